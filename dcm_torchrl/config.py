@@ -1,0 +1,146 @@
+"""Typed configuration: one dataclass per environment and algorithm, registered with Hydra.
+
+Each YAML file in ``conf/env`` and ``conf/algo`` starts from the schema registered here
+(``defaults: [<name>_schema, _self_]``), so a misspelt key or a wrongly typed value fails when
+Hydra composes the config, and ``__post_init__`` rejects out-of-range values, naming the field
+and what is allowed, before any training starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+from dcm_torchrl.objectives.correlation import CORRELATIONS
+from dcm_torchrl.objectives.multiq import WAITING_MODES
+
+
+def _check(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def _check_choice(name: str, value: str, allowed) -> None:
+    _check(value in allowed, f"{name}={value!r} is not allowed; choose one of {sorted(allowed)}")
+
+
+# ---------------------------------------------------------------------------- environments
+@dataclass
+class MovingTargetConfig:
+    """Paper case study 2: catch a randomly moving target (see docs/environments.md)."""
+
+    name: str = "moving_target"
+    grid_size: int = 10  # side of the square grid
+    max_steps: int = 500  # truncate an episode after this many steps
+    observation: str = "relative"  # "relative": target offset (361 states); "absolute": both cells
+    step_reward: float = -1.0  # reward of an ordinary move
+    bump_reward: float = -90.0  # reward of a move off the grid (the robot stays)
+    grab_reward: float = 180.0  # bonus for grabbing the target
+    target_moves: bool = True  # False: the target never moves (a sanity-check variant)
+
+    def __post_init__(self):
+        _check(
+            self.grid_size >= 2, f"env.grid_size={self.grid_size} is not allowed; it must be >= 2"
+        )
+        _check(
+            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
+        )
+        _check_choice("env.observation", self.observation, ("relative", "absolute"))
+
+
+# ---------------------------------------------------------------------------- algorithms
+@dataclass
+class TabularQConfig:
+    """What every tabular multi-Q learner shares: step size, discount, exploration, waiting robots."""
+
+    name: str = MISSING
+    alpha: float = 0.9  # learning rate, in (0, 1]
+    gamma: float = 0.9  # discount factor, in [0, 1)
+    temperature: float = 1.0  # Boltzmann temperature T (paper: 1), > 0
+    waiting: str = "frozen"  # how waiting robots take part: frozen | excluded | learn
+    waiting_reward: float = -1.0  # a waiting robot's reward under waiting=learn
+    init_q: float = 0.0  # initial value of every table entry
+
+    def __post_init__(self):
+        _check(
+            0.0 < self.alpha <= 1.0, f"algo.alpha={self.alpha} is not allowed; it must be in (0, 1]"
+        )
+        _check(
+            0.0 <= self.gamma < 1.0, f"algo.gamma={self.gamma} is not allowed; it must be in [0, 1)"
+        )
+        _check(
+            self.temperature > 0.0,
+            f"algo.temperature={self.temperature} is not allowed; it must be > 0",
+        )
+        _check_choice("algo.waiting", self.waiting, WAITING_MODES)
+
+
+@dataclass
+class DCMConfig(TabularQConfig):
+    """DCM-MultiQ: y_i = R_i + gamma * sum_j f(i,j) V_j(s'_j) (paper eq. 2)."""
+
+    name: str = "dcm"
+    correlation: str = "uniform"  # f: uniform (paper, 1/n) | identity | self
+    self_weight: float = 0.5  # own weight w for correlation=self
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_choice("algo.correlation", self.correlation, CORRELATIONS)
+        _check(
+            0.0 <= self.self_weight <= 1.0,
+            f"algo.self_weight={self.self_weight} is not allowed; it must be in [0, 1]",
+        )
+
+
+@dataclass
+class IQLConfig(TabularQConfig):
+    """Independent Q-learning: each robot on its own reward and its own next value (f = I)."""
+
+    name: str = "iql"
+
+
+# ---------------------------------------------------------------------------- the run
+@dataclass
+class TrainConfig:
+    """A training run: `python train.py env=<env> algo=<algo> robots=<n> ...`."""
+
+    env: Any = MISSING
+    algo: Any = MISSING
+    robots: int = 8  # number of robots n (the paper uses 2, 4, 8)
+    seed: int = 0  # seeds the environments and action selection
+    num_envs: int = 64  # environments in lockstep feeding one shared set of Q tables
+    total_steps: int = 20_000  # joint steps per environment
+    device: str = "cpu"  # torch device: cpu, cuda, cuda:1, ...
+    log_interval: int = 1000  # steps per environment between TensorBoard points
+    progress: bool = True  # show a progress bar
+    exists: str = "overwrite"  # an existing run directory: overwrite | error
+
+    def __post_init__(self):
+        _check(self.robots >= 1, f"robots={self.robots} is not allowed; it must be >= 1")
+        _check(self.num_envs >= 1, f"num_envs={self.num_envs} is not allowed; it must be >= 1")
+        _check(
+            self.total_steps >= 1, f"total_steps={self.total_steps} is not allowed; it must be >= 1"
+        )
+        _check(
+            self.log_interval >= 1,
+            f"log_interval={self.log_interval} is not allowed; it must be >= 1",
+        )
+        _check_choice("exists", self.exists, ("overwrite", "error"))
+
+
+#: Registries: config name -> schema.
+ENV_CONFIGS: dict[str, type] = {"moving_target": MovingTargetConfig}
+ALGO_CONFIGS: dict[str, type] = {"dcm": DCMConfig, "iql": IQLConfig}
+
+
+def register_configs() -> None:
+    """Stores every schema in Hydra's ConfigStore (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    for name, node in ENV_CONFIGS.items():
+        cs.store(group="env", name=f"{name}_schema", node=node)
+    for name, node in ALGO_CONFIGS.items():
+        cs.store(group="algo", name=f"{name}_schema", node=node)

@@ -1,0 +1,314 @@
+"""The batched multi-robot grid environment that both forage tasks build on.
+
+A subclass describes one task with four small hooks: how an episode starts (:meth:`_spawn`), how
+the world advances under a joint action (:meth:`_advance`), what each robot observes
+(:meth:`_observe`), and which extra entries it exposes (:meth:`_extra_specs` /
+:meth:`_extra_observations`). Everything else is shared here: the TorchRL specs in the
+multi-agent layout, step counting and truncation, partial resets, seeding, and a lean tensor
+path for the trainer.
+
+Why a lean path: TorchRL's public ``step``/``step_and_maybe_reset`` validate and copy
+tensordicts, which costs far more than the arithmetic of a grid step when there are few
+environments. The trainer therefore calls :meth:`step_tensors` and :meth:`reset_finished`,
+which run the very same ``_transition``/``_reset_where`` code as ``_step``/``_reset``; a test
+checks both paths produce identical transitions.
+
+Why the next episode's start is drawn during every step: TorchRL resets only when some
+environment is done, whereas a sync-free trainer resets "where done" every step. Drawing the
+spawn state inside :meth:`_transition` makes the random stream independent of when resets are
+called, so both paths stay bit-identical and no host-device synchronisation is needed.
+
+All state is a dict of tensors with leading dimension ``num_envs`` plus one ``torch.Generator``;
+:meth:`get_env_state` / :meth:`set_env_state` save and restore it exactly.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from dcm_torchrl.envs import grid
+
+State = dict[str, torch.Tensor]
+
+
+class Transition(NamedTuple):
+    """One batched joint step, as the learners consume it (lean path).
+
+    Shapes: ``B`` environments, ``n`` robots.
+    """
+
+    observation: torch.Tensor  # [B, n] int64 state index before the step
+    waiting: torch.Tensor  # [B, n] bool, robot took no part in the step (already waiting)
+    action: torch.Tensor  # [B, n] int64
+    reward: torch.Tensor  # [B, n] float
+    next_observation: torch.Tensor  # [B, n] int64, before any reset
+    next_waiting: torch.Tensor  # [B, n] bool
+    terminated: torch.Tensor  # [B] bool
+    truncated: torch.Tensor  # [B] bool
+    next_position: torch.Tensor  # [B, n, 2] int64
+
+
+def _where_env(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``torch.where`` with a per-environment ``[B]`` mask broadcast over trailing dims."""
+    return torch.where(mask.view(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+
+class MultiRobotGridEnv(EnvBase):
+    """Base class: ``n_robots`` robots on a ``height x width`` grid, ``num_envs`` in lockstep.
+
+    Keys (``B = num_envs``, ``n = n_robots``), TorchRL multi-agent layout:
+
+    - ``("agents", "observation")``: ``[B, n]`` int64, robot i's local state index ``s_i``
+      in ``[0, n_states)``.
+    - ``("agents", "waiting")``: ``[B, n]`` bool, True for a robot that has finished its part
+      (holds the target, or waits at the box) and whose action is ignored.
+    - ``("agents", "position")``: ``[B, n, 2]`` int64 ``(row, col)``.
+    - ``("agents", "action")``: ``[B, n]`` int64 in ``[0, 4)``: up, down, left, right.
+    - ``("agents", "reward")``: ``[B, n, 1]`` float.
+    - ``"step_count"``: ``[B, 1]`` int64, steps taken in the current episode.
+    - ``"done"``, ``"terminated"``, ``"truncated"``: ``[B, 1]`` bool, shared by the team.
+      ``terminated`` is the task's success (a capture, a finished task); ``truncated`` comes
+      after ``max_steps`` steps.
+    """
+
+    batch_locked = True
+    #: What one termination is called in metrics, e.g. ``"captures"``.
+    success_name: str = "successes"
+    n_actions = grid.N_MOVES
+
+    def __init__(
+        self,
+        *,
+        n_robots: int,
+        num_envs: int,
+        height: int,
+        width: int,
+        n_states: int,
+        max_steps: int,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ):
+        if n_robots < 1:
+            raise ValueError(f"n_robots must be >= 1, got {n_robots}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.n_robots = n_robots
+        self.num_envs = num_envs
+        self.height = height
+        self.width = width
+        self.n_states = n_states
+        self.max_steps = max_steps
+        self.rng = torch.Generator(device=self.device)
+        self.move_table = grid.deltas(self.device)
+        self._state: State | None = None
+        self._next_spawn: State | None = None
+        self._make_specs()
+        if seed is not None:
+            self.set_seed(seed)
+
+    # ------------------------------------------------------------------ task hooks
+    def _spawn(self) -> State:
+        """A fresh start state for every environment (drawn from ``self.rng``).
+
+        Must contain ``"position"`` ``[B, n, 2]`` and ``"waiting"`` ``[B, n]``; ``"step_count"``
+        is added here.
+        """
+        raise NotImplementedError
+
+    def _advance(
+        self, state: State, action: torch.Tensor
+    ) -> tuple[State, torch.Tensor, torch.Tensor]:
+        """Applies the joint ``action [B, n]``; returns ``(next_state, reward [B, n], terminated [B])``.
+
+        Must not modify ``state`` in place.
+        """
+        raise NotImplementedError
+
+    def _observe(self, state: State) -> torch.Tensor:
+        """Local state indices ``[B, n]`` int64."""
+        raise NotImplementedError
+
+    def _extra_specs(self) -> dict:
+        """Task-specific root observation specs (leaf specs with shape ``[B, ...]``)."""
+        return {}
+
+    def _extra_observations(self, state: State) -> dict[str, torch.Tensor]:
+        return {}
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        B, n, dev = self.batch_size, self.n_robots, self.device
+        high = torch.tensor([self.height - 1, self.width - 1], device=dev).expand(*B, n, 2)
+        self.full_observation_spec = Composite(
+            agents=Composite(
+                observation=Categorical(
+                    self.n_states, shape=(*B, n), dtype=torch.int64, device=dev
+                ),
+                waiting=Categorical(2, shape=(*B, n), dtype=torch.bool, device=dev),
+                position=Bounded(
+                    low=torch.zeros_like(high),
+                    high=high,
+                    shape=(*B, n, 2),
+                    dtype=torch.int64,
+                    device=dev,
+                ),
+                shape=(*B, n),
+                device=dev,
+            ),
+            step_count=Bounded(0, self.max_steps, shape=(*B, 1), dtype=torch.int64, device=dev),
+            **self._extra_specs(),
+            shape=B,
+            device=dev,
+        )
+        self.full_action_spec = Composite(
+            agents=Composite(
+                action=Categorical(self.n_actions, shape=(*B, n), dtype=torch.int64, device=dev),
+                shape=(*B, n),
+                device=dev,
+            ),
+            shape=B,
+            device=dev,
+        )
+        self.full_reward_spec = Composite(
+            agents=Composite(
+                reward=Unbounded(shape=(*B, n, 1), device=dev), shape=(*B, n), device=dev
+            ),
+            shape=B,
+            device=dev,
+        )
+        flag = Categorical(2, shape=(*B, 1), dtype=torch.bool, device=dev)
+        self.full_done_spec = Composite(
+            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=B, device=dev
+        )
+
+    # ------------------------------------------------------------------ shared state machine
+    def _fresh_state(self) -> State:
+        state = self._spawn()
+        state["step_count"] = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
+        return state
+
+    def _transition(self, action: torch.Tensor) -> Transition:
+        """Advances every environment by one joint step (the single source of truth)."""
+        if self._state is None:
+            raise RuntimeError(f"{type(self).__name__}: call reset() before stepping")
+        state = self._state
+        observation = self._observe(state)
+        next_state, reward, terminated = self._advance(state, action)
+        step_count = state["step_count"] + 1
+        next_state["step_count"] = step_count
+        truncated = (step_count >= self.max_steps) & ~terminated
+        self._state = next_state
+        # Draw the next episode's start now, whether or not anything resets (see module doc).
+        self._next_spawn = self._fresh_state()
+        return Transition(
+            observation=observation,
+            waiting=state["waiting"],
+            action=action,
+            reward=reward,
+            next_observation=self._observe(next_state),
+            next_waiting=next_state["waiting"],
+            terminated=terminated,
+            truncated=truncated,
+            next_position=next_state["position"],
+        )
+
+    def _reset_where(self, mask: torch.Tensor | None) -> None:
+        """Restarts the environments where ``mask [B]`` is True (all of them when ``None``)."""
+        if mask is None or self._state is None:
+            self._state = self._fresh_state()
+            return
+        spawn = self._next_spawn if self._next_spawn is not None else self._fresh_state()
+        self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
+
+    # ------------------------------------------------------------------ lean path (trainer)
+    def step_tensors(self, action: torch.Tensor) -> Transition:
+        """One joint step without tensordicts; see the module docstring."""
+        return self._transition(action)
+
+    def reset_finished(self, done: torch.Tensor) -> None:
+        """Partial reset of the environments where ``done [B]`` is True, without a sync."""
+        self._reset_where(done)
+
+    def observation(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current ``(observation [B, n], waiting [B, n])``."""
+        return self._observe(self._state), self._state["waiting"]
+
+    @property
+    def state(self) -> State:
+        """The current state tensors (read-only view; do not modify)."""
+        return self._state
+
+    # ------------------------------------------------------------------ TorchRL overrides
+    def _observation_td(self) -> TensorDict:
+        state = self._state
+        agents = TensorDict(
+            {
+                "observation": self._observe(state),
+                "waiting": state["waiting"],
+                "position": state["position"],
+            },
+            batch_size=(*self.batch_size, self.n_robots),
+            device=self.device,
+        )
+        return TensorDict(
+            {
+                "agents": agents,
+                "step_count": state["step_count"].unsqueeze(-1),
+                **self._extra_observations(state),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():  # noqa: SIM118 (TensorDict)
+            mask = tensordict.get("_reset").reshape(self.batch_size)
+        self._reset_where(mask)
+        out = self._observation_td()
+        zeros = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        out.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        t = self._transition(tensordict.get(("agents", "action")))
+        out = self._observation_td()
+        out.set(("agents", "reward"), t.reward.unsqueeze(-1))
+        out.set("terminated", t.terminated.unsqueeze(-1))
+        out.set("truncated", t.truncated.unsqueeze(-1))
+        out.set("done", (t.terminated | t.truncated).unsqueeze(-1))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            seed = int(torch.empty((), dtype=torch.int64).random_().item())
+        self.rng.manual_seed(seed)
+
+    # ------------------------------------------------------------------ checkpointing
+    def get_env_state(self) -> dict:
+        """Everything needed to continue exactly: state tensors, pre-drawn spawn, RNG."""
+        return {
+            "state": None
+            if self._state is None
+            else {k: v.clone() for k, v in self._state.items()},
+            "next_spawn": None
+            if self._next_spawn is None
+            else {k: v.clone() for k, v in self._next_spawn.items()},
+            "rng": self.rng.get_state(),
+        }
+
+    def set_env_state(self, saved: dict) -> None:
+        def _to(d):
+            return None if d is None else {k: v.to(self.device) for k, v in d.items()}
+
+        self._state = _to(saved["state"])
+        self._next_spawn = _to(saved["next_spawn"])
+        self.rng.set_state(saved["rng"])

@@ -1,0 +1,72 @@
+"""Grid mechanics shared by every forage task: moves, walls, cell indexing.
+
+Both forage tasks of the paper live on a discrete grid where a robot moves up, down, left or
+right and stays in place when the move would leave the grid or enter a wall. Keeping that rule
+in one function means the two environments cannot drift apart, and every function here works on
+arbitrary leading batch dimensions, so one call moves every robot of every environment at once.
+
+Coordinates are ``(row, col)`` with row 0 at the top; a cell's flat index is ``row * width + col``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+#: Action meanings, in action-index order.
+ACTION_NAMES = ("up", "down", "left", "right")
+N_MOVES = len(ACTION_NAMES)
+
+# (d_row, d_col) per action; index N_MOVES is "stay", used by the moving target.
+_DELTAS = ((-1, 0), (1, 0), (0, -1), (0, 1), (0, 0))
+STAY = N_MOVES
+
+
+def deltas(device: torch.device | str | None = None) -> torch.Tensor:
+    """The move table ``[N_MOVES + 1, 2]`` (up, down, left, right, stay)."""
+    return torch.tensor(_DELTAS, dtype=torch.int64, device=device)
+
+
+def move(
+    position: torch.Tensor,
+    action: torch.Tensor,
+    move_table: torch.Tensor,
+    height: int,
+    width: int,
+    walls: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Applies one move per entity; blocked moves leave the entity where it was.
+
+    Args:
+        position: ``[*B, 2]`` int64 cells.
+        action: ``[*B]`` int64 indices into ``move_table``.
+        move_table: ``[K, 2]`` int64 deltas, from :func:`deltas`.
+        height, width: grid size.
+        walls: optional ``[height * width]`` bool, True where a wall stands.
+
+    Returns:
+        ``(new_position [*B, 2], blocked [*B])``: ``blocked`` is True where the move would have
+        left the grid or entered a wall (a "stay" is never blocked).
+    """
+    candidate = position + move_table[action]  # [*B, 2]
+    row, col = candidate.unbind(-1)
+    blocked = (row < 0) | (row >= height) | (col < 0) | (col >= width)
+    if walls is not None:
+        # Clamp first so that off-grid candidates index a valid cell; they are blocked anyway.
+        flat = row.clamp(0, height - 1) * width + col.clamp(0, width - 1)
+        blocked = blocked | walls[flat]
+    return torch.where(blocked.unsqueeze(-1), position, candidate), blocked
+
+
+def cell_index(position: torch.Tensor, width: int) -> torch.Tensor:
+    """Flat cell index ``[*B]`` of ``[*B, 2]`` positions."""
+    return position[..., 0] * width + position[..., 1]
+
+
+def cell_position(index: torch.Tensor, width: int) -> torch.Tensor:
+    """Inverse of :func:`cell_index`: ``[*B]`` flat indices to ``[*B, 2]`` positions."""
+    return torch.stack((index // width, index % width), dim=-1)
+
+
+def same_cell(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """True where two broadcastable ``[..., 2]`` position tensors name the same cell."""
+    return (a == b).all(-1)

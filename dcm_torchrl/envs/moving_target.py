@@ -1,0 +1,158 @@
+"""Catching a randomly moving target on a grid (the paper's case study 2, section IV.B)."""
+
+from __future__ import annotations
+
+import torch
+from torchrl.data import Bounded
+
+from dcm_torchrl.envs import grid
+from dcm_torchrl.envs.base import MultiRobotGridEnv, State
+
+OBSERVATIONS = ("relative", "absolute")
+
+
+class MovingTargetEnv(MultiRobotGridEnv):
+    """``n`` robots catch one randomly moving target on a ``grid_size x grid_size`` grid.
+
+    Rules of one step, in order:
+
+    1. Every robot that is not holding the target moves (up, down, left, right). A move off the
+       grid leaves it in place with ``bump_reward`` (-90); any other move gives ``step_reward`` (-1).
+    2. A robot that ends on the target's cell grabs it (``grab_reward``, +180, on top of its move
+       reward) and holds it from then on: its actions are ignored and it gets reward 0.
+    3. If nobody holds the target, the target moves uniformly among {stay, up, down, left, right}
+       (off-grid means stay); a robot on its new cell grabs it (+180).
+    4. When every robot holds the target the episode terminates: one **capture**. After
+       ``max_steps`` steps it is truncated.
+
+    Reset: the target is drawn uniformly over the cells, then each robot uniformly over the
+    other cells (so each robot is marginally uniform and the target never starts on a robot).
+
+    Robot i's local state ``s_i``:
+
+    - ``observation="relative"`` (default): the target's offset ``(d_row, d_col)`` from the robot,
+      ``(2 G - 1)^2`` states (361 for G = 10), plus one **holding state** (index 361).
+    - ``observation="absolute"``: ``(own cell, target cell)``, ``G^4`` states, plus the holding state.
+
+    The holding state is an index no searching robot ever has. This matters for DCM-MultiQ: if a
+    holder shared an index with a searching robot (e.g. offset (0, 0)), the holders' values in the
+    ``1/n`` mix would come from a trained entry, and DCM barely learns (see ``docs/algorithm.md``).
+
+    Keys: those of :class:`~dcm_torchrl.envs.base.MultiRobotGridEnv`, with ``waiting`` meaning
+    "holds the target", plus ``"target_position"`` ``[B, 2]`` int64.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = MovingTargetEnv(n_robots=2, num_envs=4, seed=0)
+        >>> check_env_specs(env)
+        >>> td = env.rollout(3)
+        >>> td["next", "agents", "reward"].shape
+        torch.Size([4, 3, 2, 1])
+    """
+
+    success_name = "captures"
+
+    def __init__(
+        self,
+        *,
+        n_robots: int = 2,
+        num_envs: int = 1,
+        grid_size: int = 10,
+        max_steps: int = 500,
+        observation: str = "relative",
+        step_reward: float = -1.0,
+        bump_reward: float = -90.0,
+        grab_reward: float = 180.0,
+        target_moves: bool = True,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ):
+        if grid_size < 2:
+            raise ValueError(f"grid_size must be >= 2, got {grid_size}")
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+        self.grid_size = grid_size
+        self.observation_mode = observation
+        self.step_reward = float(step_reward)
+        self.bump_reward = float(bump_reward)
+        self.grab_reward = float(grab_reward)
+        self.target_moves = bool(target_moves)
+        n_cells = grid_size * grid_size
+        if observation == "relative":
+            self.holding_state = (2 * grid_size - 1) ** 2
+        else:
+            self.holding_state = n_cells * n_cells
+        super().__init__(
+            n_robots=n_robots,
+            num_envs=num_envs,
+            height=grid_size,
+            width=grid_size,
+            n_states=self.holding_state + 1,
+            max_steps=max_steps,
+            device=device,
+            seed=seed,
+        )
+
+    # ------------------------------------------------------------------ hooks
+    def _extra_specs(self) -> dict:
+        B, G = self.batch_size, self.grid_size
+        return {
+            "target_position": Bounded(
+                0, G - 1, shape=(*B, 2), dtype=torch.int64, device=self.device
+            )
+        }
+
+    def _extra_observations(self, state: State) -> dict[str, torch.Tensor]:
+        return {"target_position": state["target"]}
+
+    def _spawn(self) -> State:
+        B, n, C, dev = self.num_envs, self.n_robots, self.grid_size**2, self.device
+        target = torch.randint(0, C, (B,), generator=self.rng, device=dev)  # [B]
+        robots = torch.randint(0, C - 1, (B, n), generator=self.rng, device=dev)  # [B, n]
+        robots = robots + (robots >= target.unsqueeze(-1)).long()  # skip the target's cell
+        return {
+            "position": grid.cell_position(robots, self.grid_size),  # [B, n, 2]
+            "target": grid.cell_position(target, self.grid_size),  # [B, 2]
+            "waiting": torch.zeros(B, n, dtype=torch.bool, device=dev),  # [B, n] holding
+        }
+
+    def _advance(self, state: State, action: torch.Tensor):
+        G = self.grid_size
+        position, target, holding = state["position"], state["target"], state["waiting"]
+
+        # 1. searching robots move; holders stay put and earn nothing.
+        moved, bumped = grid.move(position, action, self.move_table, G, G)  # [B, n, 2], [B, n]
+        position = torch.where(holding.unsqueeze(-1), position, moved)
+        reward = torch.where(bumped, self.bump_reward, self.step_reward)  # [B, n]
+        reward = reward.masked_fill(holding, 0.0)
+
+        # 2. robots that stepped onto the target grab it.
+        grabbed = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
+        holding = holding | grabbed
+
+        # 3. an unheld target moves; searching robots on its new cell grab it.
+        free = ~holding.any(-1)  # [B]
+        target_move = torch.randint(
+            0, grid.N_MOVES + 1, free.shape, generator=self.rng, device=self.device
+        )
+        if self.target_moves:
+            moved_target, _ = grid.move(target, target_move, self.move_table, G, G)
+            target = torch.where(free.unsqueeze(-1), moved_target, target)
+            caught = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
+            grabbed = grabbed | caught
+            holding = holding | caught
+
+        reward = reward + self.grab_reward * grabbed
+        terminated = holding.all(-1)  # [B] capture
+        return {"position": position, "target": target, "waiting": holding}, reward, terminated
+
+    def _observe(self, state: State) -> torch.Tensor:
+        position, target, holding = state["position"], state["target"], state["waiting"]
+        G = self.grid_size
+        if self.observation_mode == "relative":
+            offset = target.unsqueeze(1) - position + (G - 1)  # [B, n, 2] in [0, 2G-2]
+            index = offset[..., 0] * (2 * G - 1) + offset[..., 1]
+        else:
+            own = grid.cell_index(position, G)  # [B, n]
+            index = own * (G * G) + grid.cell_index(target, G).unsqueeze(-1)
+        return index.masked_fill(holding, self.holding_state)  # [B, n]

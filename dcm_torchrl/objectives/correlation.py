@@ -1,0 +1,80 @@
+"""Correlation matrices ``f``: how much robot i's target listens to robot j's value.
+
+DCM-MultiQ's target is ``y_i = R_i + gamma * sum_j f(i, j) V_j(s'_j)`` with ``f`` row-stochastic
+(each row sums to one). The paper uses the uniform ``f = 1/n``; independent Q-learning is
+``f = I``. A correlation is an ``nn.Module`` so that a *dynamic* matrix (recomputed from the
+robots' positions every step) fits the same slot as a fixed one: ``forward(position [B, n, 2])``
+returns ``[n, n]`` (static) or ``[B, n, n]`` (dynamic).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def check_row_stochastic(matrix: torch.Tensor, atol: float = 1e-5) -> torch.Tensor:
+    """Raises ``ValueError`` unless ``matrix [..., n, n]`` is non-negative with rows summing to 1."""
+    if matrix.ndim < 2 or matrix.shape[-1] != matrix.shape[-2]:
+        raise ValueError(
+            f"a correlation matrix must be square [n, n], got shape {tuple(matrix.shape)}"
+        )
+    if (matrix < 0).any():
+        raise ValueError(
+            f"a correlation matrix must be non-negative, got min {matrix.min().item():.4g}"
+        )
+    rows = matrix.sum(-1)
+    if not torch.allclose(rows, torch.ones_like(rows), atol=atol):
+        raise ValueError(
+            f"each row of a correlation matrix must sum to 1, got row sums {rows.tolist()}"
+        )
+    return matrix
+
+
+def uniform(n: int) -> torch.Tensor:
+    """The paper's ``f(i, j) = 1/n``."""
+    return torch.full((n, n), 1.0 / n)
+
+
+def identity(n: int) -> torch.Tensor:
+    """``f = I``: each robot bootstraps on its own value only (independent Q-learning)."""
+    return torch.eye(n)
+
+
+def self_weighted(n: int, weight: float) -> torch.Tensor:
+    """Own weight ``w`` on the diagonal, ``(1 - w) / (n - 1)`` elsewhere (the paper's future work)."""
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"self weight must be in [0, 1], got {weight}")
+    if n == 1:
+        return torch.ones(1, 1)
+    off = (1.0 - weight) / (n - 1)
+    return torch.full((n, n), off) + (weight - off) * torch.eye(n)
+
+
+class StaticCorrelation(nn.Module):
+    """A fixed row-stochastic matrix, kept as a buffer (saved with the learner's state)."""
+
+    def __init__(self, matrix: torch.Tensor):
+        super().__init__()
+        self.register_buffer("matrix", check_row_stochastic(matrix.float()))
+
+    @property
+    def n_agents(self) -> int:
+        return self.matrix.shape[-1]
+
+    def forward(self, position: torch.Tensor | None = None) -> torch.Tensor:
+        return self.matrix  # [n, n]
+
+
+#: Registry: config name -> builder ``(n_agents, **options) -> Correlation``.
+CORRELATIONS = {
+    "uniform": lambda n, **_: StaticCorrelation(uniform(n)),
+    "identity": lambda n, **_: StaticCorrelation(identity(n)),
+    "self": lambda n, self_weight=0.5, **_: StaticCorrelation(self_weighted(n, self_weight)),
+}
+
+
+def make_correlation(name: str, n_agents: int, **options) -> nn.Module:
+    if name not in CORRELATIONS:
+        raise ValueError(f"unknown correlation {name!r}; choose one of {sorted(CORRELATIONS)}")
+    return CORRELATIONS[name](n_agents, **options)

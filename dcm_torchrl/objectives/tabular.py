@@ -1,0 +1,83 @@
+"""The exact tabular step ``Q <- Q + alpha * delta`` (paper eq. 2), batched, without autograd.
+
+With one environment this is the paper's update: ``(1 - alpha) Q + alpha y``. With ``B``
+environments in lockstep several of them can hit the same ``(robot, state, action)`` entry in
+one step. The rule here: **the entry moves by alpha times the mean of their TD errors**, i.e.
+towards the mean of their targets, ``Q <- (1 - alpha) Q + alpha * mean(y)``. That keeps one
+step of size alpha per entry per joint step whatever B is (a sum would take steps of
+``k * alpha`` and diverge), and reduces to the single-environment rule when there are no
+duplicates.
+
+Implementation: each sample adds ``alpha * delta / count(entry)`` with ``index_add_`` into the
+flat table, so the cost is O(B n) per step, never O(table), and nothing synchronises with the
+host.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dcm_torchrl.envs.base import Transition
+from dcm_torchrl.modules.qtable import QTable
+
+
+class TabularQUpdate:
+    """Applies a loss module's TD errors to a :class:`QTable` in place.
+
+    Args:
+        loss_module: provides ``td_error`` (e.g. :class:`~dcm_torchrl.objectives.MultiQLoss`)
+            and owns ``q_network``, which must be a :class:`QTable`.
+        alpha: learning rate in ``(0, 1]``.
+    """
+
+    def __init__(self, loss_module, alpha: float):
+        if not 0.0 < alpha <= 1.0:
+            raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+        table = loss_module.q_network
+        if not isinstance(table, QTable):
+            raise TypeError(f"TabularQUpdate needs a QTable, got {type(table).__name__}")
+        self.loss = loss_module
+        self.table = table
+        self.alpha = float(alpha)
+        n, S, A = table.table.shape
+        self._counts = torch.zeros(n * S * A, device=table.table.device)  # scratch, kept at 0
+        self._base = torch.arange(n, device=table.table.device) * S  # [n] row offset per robot
+
+    def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Index of ``(robot, s, a)`` in the flattened table, ``[B, n]``."""
+        return (self._base + observation) * self.table.n_actions + action
+
+    @torch.no_grad()
+    def step(self, t: Transition) -> dict[str, torch.Tensor]:
+        """Updates the table from one batched transition.
+
+        Returns per-robot statistics over the entries updated in this step, as tensors (no sync):
+        ``dq_sum [n]`` (sum of signed dQ over updated entries), ``dq_abs_sum [n]`` and
+        ``entries [n]`` (how many distinct entries were updated).
+        """
+        table = self.table.table.data  # [n, S, A]
+        flat_table = table.view(-1)
+        q = self.table(t.observation)  # [B, n, A]
+        q_taken = q.gather(-1, t.action.unsqueeze(-1)).squeeze(-1)  # [B, n]
+        next_q = self.table(t.next_observation)  # [B, n, A]
+        delta, update = self.loss.td_error(
+            q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
+        )  # [B, n], [B, n]
+        index = self.flat_index(t.observation, t.action).reshape(-1)  # [B*n]
+        weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
+
+        self._counts.index_add_(0, index, weight)
+        share = weight / self._counts[index].clamp_min(1.0)  # 1/count(entry) per updated sample
+        flat_table.index_add_(0, index, self.alpha * delta.reshape(-1) * share)
+        self._counts.index_fill_(0, index, 0.0)
+
+        # Each entry's dQ is alpha * mean(delta) over its samples; weighting samples by `share`
+        # counts every distinct entry once.
+        dq = flat_table[index] - q_taken.reshape(-1)  # new minus old value of each sample's entry
+        share = share.view_as(delta)  # [B, n]
+        dq = dq.view_as(delta)
+        return {
+            "dq_sum": (share * dq).sum(0),  # [n]
+            "dq_abs_sum": (share * dq.abs()).sum(0),  # [n]
+            "entries": share.sum(0),  # [n]
+        }

@@ -1,0 +1,81 @@
+"""Config composition, and errors that name the bad value before training starts."""
+
+from __future__ import annotations
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+from omegaconf.errors import ConfigKeyError, ValidationError
+
+from dcm_torchrl.config import ALGO_CONFIGS, ENV_CONFIGS, DCMConfig, TrainConfig
+from dcm_torchrl.train import CONFIG_DIR
+
+
+def load(*overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        cfg = compose("config", overrides=list(overrides))
+    return OmegaConf.to_object(cfg)
+
+
+def test_defaults_compose():
+    cfg = load()
+    assert isinstance(cfg, TrainConfig)
+    assert isinstance(cfg.algo, DCMConfig)
+    assert cfg.env.name == "moving_target" and cfg.algo.name == "dcm"
+    assert cfg.algo.alpha == 0.9 and cfg.algo.gamma == 0.9 and cfg.algo.temperature == 1.0
+
+
+@pytest.mark.parametrize("env", sorted(ENV_CONFIGS))
+@pytest.mark.parametrize("algo", sorted(ALGO_CONFIGS))
+def test_every_registered_config_composes(env, algo):
+    cfg = load(f"env={env}", f"algo={algo}", "robots=3")
+    assert cfg.env.name == env and cfg.algo.name == algo and cfg.robots == 3
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("algo.alpha=0", "algo.alpha=0.0 is not allowed; it must be in (0, 1]"),
+        ("algo.alpha=1.5", "algo.alpha=1.5"),
+        ("algo.gamma=1.0", "algo.gamma=1.0 is not allowed; it must be in [0, 1)"),
+        ("algo.gamma=-0.1", "algo.gamma=-0.1"),
+        ("algo.temperature=0", "algo.temperature=0.0 is not allowed; it must be > 0"),
+        ("algo.temperature=-1", "algo.temperature"),
+        ("robots=0", "robots=0 is not allowed; it must be >= 1"),
+        ("num_envs=0", "num_envs=0"),
+        (
+            "algo.waiting=sleep",
+            "algo.waiting='sleep' is not allowed; choose one of ['excluded', 'frozen', 'learn']",
+        ),
+        ("algo.correlation=bogus", "algo.correlation='bogus'"),
+        ("env.observation=polar", "env.observation='polar'"),
+    ],
+)
+def test_bad_values_fail_with_a_message_naming_them(override, message):
+    with pytest.raises(ValueError) as err:
+        load(override)
+    assert message in str(err.value)
+
+
+def test_unknown_key_fails():
+    with pytest.raises(ConfigCompositionException) as err:
+        load("algo.alpah=0.5")
+    assert "alpah" in str(err.value.__cause__ or err.value)
+
+
+def test_wrong_type_fails():
+    with pytest.raises((ConfigCompositionException, ValidationError)) as err:
+        load("robots=many")
+    assert "robots" in str(err.value.__cause__ or err.value)
+
+
+def test_unknown_env_fails_listing_the_choices():
+    with pytest.raises(ConfigCompositionException) as err:
+        load("env=mars")
+    assert "mars" in str(err.value) and "moving_target" in str(err.value)
+
+
+def test_unknown_top_level_key_fails():
+    with pytest.raises((ConfigCompositionException, ConfigKeyError)):
+        load("robot=3")

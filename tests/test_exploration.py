@@ -1,0 +1,56 @@
+"""Boltzmann selection: the right distribution, stable for large Q, seeded, greedy in eval."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy
+
+
+def test_boltzmann_matches_softmax():
+    q = torch.tensor([1.0, 0.0, -1.0, 2.0])
+    policy = BoltzmannPolicy(temperature=1.0, seed=0)
+    draws = policy.sample(q.expand(200_000, 4))
+    freq = torch.bincount(draws, minlength=4).float() / draws.numel()
+    assert torch.allclose(freq, torch.softmax(q, -1), atol=0.005)
+
+
+def test_temperature_scales_the_logits():
+    q = torch.tensor([2.0, 0.0])
+    policy = BoltzmannPolicy(temperature=4.0, seed=1)
+    freq = policy.sample(q.expand(100_000, 2)).float().mean()
+    assert abs(freq - torch.softmax(q / 4.0, -1)[1]) < 0.005
+
+
+def test_huge_q_values_do_not_overflow():
+    q = torch.tensor([[180.0, 179.0, -90.0, 1e4]])
+    assert torch.isinf(torch.exp(q)).any()  # the naive formula would overflow
+    a = BoltzmannPolicy(seed=0).sample(q.expand(1000, 4))
+    assert (a == 3).all()
+    close = torch.tensor([180.0, 179.0, -90.0, -90.0]).expand(100_000, 4)
+    freq = (BoltzmannPolicy(seed=0).sample(close) == 1).float().mean()
+    assert abs(freq - torch.softmax(close[0], -1)[1]) < 0.01
+
+
+def test_seeded_and_reproducible():
+    q = torch.randn(64, 8, 4)
+    a = BoltzmannPolicy(seed=5).sample(q)
+    b = BoltzmannPolicy(seed=5).sample(q)
+    c = BoltzmannPolicy(seed=6).sample(q)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+
+
+def test_greedy_under_deterministic_exploration():
+    q = torch.tensor([[[0.0, 3.0, 1.0, 2.0], [5.0, 0.0, 0.0, 0.0]]])
+    td = TensorDict({("agents", "action_value"): q}, batch_size=[1])
+    for policy in (BoltzmannPolicy(seed=0), EpsilonGreedyPolicy(epsilon=1.0, seed=0)):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            assert policy(td.clone())["agents", "action"].tolist() == [[1, 0]]
+
+
+def test_epsilon_greedy_rate():
+    q = torch.tensor([0.0, 1.0, 0.0, 0.0]).expand(100_000, 4)
+    a = EpsilonGreedyPolicy(epsilon=0.2, seed=0).sample(q)
+    assert abs((a == 1).float().mean() - (0.8 + 0.2 / 4)) < 0.01

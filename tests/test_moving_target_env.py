@@ -1,0 +1,251 @@
+"""Rules, specs, resets and seeding of the moving-target environment."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import actions, place
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from dcm_torchrl.envs import MovingTargetEnv
+
+UP, DOWN, LEFT, RIGHT = range(4)
+
+
+@pytest.mark.parametrize("n", [1, 2, 4, 8, 32])
+@pytest.mark.parametrize("observation", ["relative", "absolute"])
+def test_check_env_specs(n, observation):
+    env = MovingTargetEnv(n_robots=n, num_envs=3, observation=observation, seed=0)
+    check_env_specs(env)
+
+
+def test_keys_and_shapes():
+    env = MovingTargetEnv(n_robots=3, num_envs=5, seed=0)
+    td = env.rollout(4)
+    assert td["agents", "observation"].shape == (5, 4, 3)
+    assert td["agents", "observation"].dtype == torch.int64
+    assert td["agents", "action"].shape == (5, 4, 3)
+    assert td["next", "agents", "reward"].shape == (5, 4, 3, 1)
+    assert td["next", "agents", "waiting"].dtype == torch.bool
+    assert td["next", "done"].shape == (5, 4, 1)
+    assert env.n_states == 362 and env.holding_state == 361
+    assert MovingTargetEnv(n_robots=1, observation="absolute").n_states == 10_001
+
+
+def test_move_and_step_reward():
+    env = MovingTargetEnv(n_robots=4, target_moves=False, seed=0)
+    env.reset()
+    place(env, [[5, 5], [5, 5], [5, 5], [5, 5]], target=[0, 9])
+    t = env.step_tensors(actions(UP, DOWN, LEFT, RIGHT))
+    assert env.state["position"][0].tolist() == [[4, 5], [6, 5], [5, 4], [5, 6]]
+    assert t.reward[0].tolist() == [-1.0] * 4
+    assert not t.terminated.any() and not t.truncated.any()
+
+
+def test_boundary_bump_stays_with_penalty():
+    env = MovingTargetEnv(n_robots=4, target_moves=False, seed=0)
+    env.reset()
+    place(env, [[0, 3], [9, 3], [3, 0], [3, 9]], target=[5, 5])
+    t = env.step_tensors(actions(UP, DOWN, LEFT, RIGHT))
+    assert env.state["position"][0].tolist() == [[0, 3], [9, 3], [3, 0], [3, 9]]
+    assert t.reward[0].tolist() == [-90.0] * 4
+
+
+def test_grab_then_hold():
+    env = MovingTargetEnv(n_robots=2, target_moves=False, seed=0)
+    env.reset()
+    place(env, [[4, 4], [0, 0]], target=[4, 5])
+    t = env.step_tensors(actions(RIGHT, DOWN))
+    assert t.reward[0].tolist() == [179.0, -1.0]  # +180 on top of the move's -1
+    assert t.next_waiting[0].tolist() == [True, False]
+    assert t.next_observation[0, 0] == env.holding_state
+    # A holder's action is ignored and it earns nothing.
+    t = env.step_tensors(actions(UP, DOWN))
+    assert env.state["position"][0, 0].tolist() == [4, 5]
+    assert t.reward[0, 0] == 0.0 and t.waiting[0, 0]
+
+
+def test_held_target_does_not_move():
+    env = MovingTargetEnv(n_robots=2, num_envs=64, seed=1)
+    env.reset()
+    place(env, [[4, 5], [0, 0]], target=[4, 5], waiting=[True, False])
+    for _ in range(20):
+        env.step_tensors(actions(UP, UP, num_envs=64))
+        assert (env.state["target"] == torch.tensor([4, 5])).all()
+
+
+def test_free_target_moves_uniformly_among_stay_and_four_moves():
+    B = 20_000
+    env = MovingTargetEnv(n_robots=1, num_envs=B, seed=2)
+    env.reset()
+    place(env, [[0, 0]], target=[5, 5])
+    env.step_tensors(actions(UP, num_envs=B))  # robot bumps; the target moves once
+    delta = env.state["target"] - torch.tensor([5, 5])
+    assert (delta.abs().sum(-1) <= 1).all()
+    counts = torch.stack(
+        [
+            (delta == torch.tensor(d)).all(-1).sum()
+            for d in [(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)]
+        ]
+    )
+    assert counts.sum() == B
+    assert ((counts.float() / B - 0.2).abs() < 0.02).all(), counts
+
+
+def test_target_off_grid_means_stay():
+    B = 4000
+    env = MovingTargetEnv(n_robots=1, num_envs=B, seed=3)
+    env.reset()
+    place(env, [[9, 9]], target=[0, 0])
+    env.step_tensors(actions(DOWN, num_envs=B))
+    target = env.state["target"]
+    assert (target >= 0).all()
+    stayed = (target == 0).all(-1).float().mean()
+    assert abs(stayed - 0.6) < 0.05  # stay, up (blocked) and left (blocked): 3 of 5
+
+
+def test_target_moving_onto_robot_is_grabbed():
+    B = 4000
+    env = MovingTargetEnv(n_robots=1, num_envs=B, seed=4)
+    env.reset()
+    # The robot bumps into the top wall at (0, 5); the target at (1, 5) moves up onto it w.p. 1/5.
+    place(env, [[0, 5]], target=[1, 5])
+    t = env.step_tensors(actions(UP, num_envs=B))
+    caught = (env.state["target"] == torch.tensor([0, 5])).all(-1)
+    assert torch.equal(t.next_waiting[:, 0], caught)
+    assert torch.equal(t.terminated, caught)
+    assert (t.reward[caught, 0] == 90.0).all()  # -90 bump + 180 grab
+    assert (t.reward[~caught, 0] == -90.0).all()
+    assert abs(caught.float().mean() - 0.2) < 0.03
+
+
+def test_capture_terminates_when_everyone_holds():
+    env = MovingTargetEnv(n_robots=3, target_moves=False, seed=0)
+    env.reset()
+    place(env, [[4, 5], [4, 4], [3, 5]], target=[4, 5], waiting=[True, False, False])
+    t = env.step_tensors(actions(UP, RIGHT, UP))  # robot 1 grabs, robot 2 moves away
+    assert t.next_waiting[0].tolist() == [True, True, False] and not t.terminated.any()
+    t = env.step_tensors(actions(UP, UP, DOWN))
+    assert not t.terminated.any()
+    t = env.step_tensors(actions(UP, UP, DOWN))  # robot 2 reaches the target
+    assert t.terminated.all() and t.reward[0].tolist() == [0.0, 0.0, 179.0]
+    t2 = env.rollout(1)  # TorchRL view of a capture
+    assert t2["next", "terminated"].dtype == torch.bool
+
+
+def test_truncation_at_max_steps():
+    env = MovingTargetEnv(n_robots=1, num_envs=2, max_steps=3, target_moves=False, seed=0)
+    env.reset()
+    place(env, [[0, 0]], target=[9, 9])
+    flags = [env.step_tensors(actions(UP, num_envs=2)).truncated.tolist() for _ in range(3)]
+    assert flags == [[False, False], [False, False], [True, True]]
+
+
+def test_partial_reset_touches_only_masked_envs():
+    env = MovingTargetEnv(n_robots=2, num_envs=6, seed=5)
+    env.reset()
+    env.step_tensors(torch.zeros(6, 2, dtype=torch.int64))
+    before = {k: v.clone() for k, v in env.state.items()}
+    mask = torch.tensor([True, False, True, False, False, True])
+    td = TensorDict({"_reset": mask.unsqueeze(-1)}, batch_size=[6])
+    out = env.reset(td)
+    after = env.state
+    for key in before:
+        assert torch.equal(after[key][~mask], before[key][~mask]), key
+    assert (after["step_count"][mask] == 0).all()
+    assert torch.equal(out["agents", "position"][mask], after["position"][mask])
+
+
+def test_reset_never_puts_target_on_a_robot():
+    env = MovingTargetEnv(n_robots=8, num_envs=5000, seed=6)
+    env.reset()
+    for _ in range(3):
+        on = (env.state["position"] == env.state["target"].unsqueeze(1)).all(-1)
+        assert not on.any()
+        env.step_tensors(torch.zeros(5000, 8, dtype=torch.int64))
+        env.reset_finished(torch.ones(5000, dtype=torch.bool))
+    # Each robot's start cell is (close to) uniform over the 100 cells.
+    cells = env._next_spawn["position"][:, 0, 0] * 10 + env._next_spawn["position"][:, 0, 1]
+    assert torch.bincount(cells, minlength=100).min() > 20
+
+
+def test_seeding_reproduces_and_differs():
+    def rollout(seed):
+        env = MovingTargetEnv(n_robots=2, num_envs=4, seed=seed)
+        torch.manual_seed(0)  # rollout's random actions come from the global generator
+        return env.rollout(50, break_when_any_done=False)
+
+    a, b, c = rollout(7), rollout(7), rollout(8)
+    assert torch.equal(a["next", "agents", "observation"], b["next", "agents", "observation"])
+    assert not torch.equal(a["next", "agents", "observation"], c["next", "agents", "observation"])
+
+
+def test_lean_path_matches_torchrl_step_and_maybe_reset():
+    """The trainer's tensor path and TorchRL's public API produce identical transitions."""
+    B, n, T = 16, 3, 300
+    gen = torch.Generator().manual_seed(0)
+    acts = torch.randint(0, 4, (T, B, n), generator=gen)
+    lean = MovingTargetEnv(n_robots=n, num_envs=B, max_steps=20, seed=9)
+    public = MovingTargetEnv(n_robots=n, num_envs=B, max_steps=20, seed=9)
+    lean.reset()
+    td = public.reset()
+    for k in range(T):
+        obs, _ = lean.observation()
+        assert torch.equal(obs, td["agents", "observation"])
+        t = lean.step_tensors(acts[k])
+        lean.reset_finished(t.terminated | t.truncated)
+        td["agents", "action"] = acts[k]
+        out, td = public.step_and_maybe_reset(td)
+        assert torch.equal(t.reward, out["next", "agents", "reward"].squeeze(-1))
+        assert torch.equal(t.next_observation, out["next", "agents", "observation"])
+        assert torch.equal(t.terminated, out["next", "terminated"].squeeze(-1))
+        assert torch.equal(t.truncated, out["next", "truncated"].squeeze(-1))
+
+
+def test_env_state_round_trip_continues_exactly():
+    env = MovingTargetEnv(n_robots=2, num_envs=8, seed=10)
+    env.reset()
+    acts = torch.randint(0, 4, (40, 8, 2), generator=torch.Generator().manual_seed(1))
+    for k in range(10):
+        t = env.step_tensors(acts[k])
+        env.reset_finished(t.terminated | t.truncated)
+    saved = env.get_env_state()
+    first = [env.step_tensors(acts[k]).next_observation for k in range(10, 20)]
+    env.set_env_state(saved)
+    again = [env.step_tensors(acts[k]).next_observation for k in range(10, 20)]
+    assert all(torch.equal(x, y) for x, y in zip(first, again, strict=True))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(1, 5),
+    grid_size=st.integers(2, 6),
+    seed=st.integers(0, 2**31 - 1),
+    steps=st.integers(1, 60),
+)
+def test_invariants_under_random_actions(n, grid_size, seed, steps):
+    env = MovingTargetEnv(n_robots=n, num_envs=8, grid_size=grid_size, max_steps=25, seed=seed)
+    env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    allowed_searching = {-1.0, -90.0, 179.0, 90.0}
+    for _ in range(steps):
+        before = {k: v.clone() for k, v in env.state.items()}
+        t = env.step_tensors(torch.randint(0, 4, (8, n), generator=gen))
+        state = env.state
+        pos = state["position"]
+        assert ((pos >= 0) & (pos < grid_size)).all()
+        assert ((state["target"] >= 0) & (state["target"] < grid_size)).all()
+        # Holders never move, earn nothing, and stay holders; searchers never stand on the target.
+        held = before["waiting"]
+        assert torch.equal(pos[held], before["position"][held])
+        assert (t.reward[held] == 0).all() and state["waiting"][held].all()
+        assert set(t.reward[~held].tolist()) <= allowed_searching
+        on_target = (pos == state["target"].unsqueeze(1)).all(-1)
+        assert torch.equal(on_target, state["waiting"])
+        # The holding state is used by holders and by nobody else.
+        assert torch.equal(t.next_observation == env.holding_state, t.next_waiting)
+        assert torch.equal(t.terminated, state["waiting"].all(-1))
+        env.reset_finished(t.terminated | t.truncated)

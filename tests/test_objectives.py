@@ -1,0 +1,220 @@
+"""The update rules against numbers computed by hand."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from dcm_torchrl.envs import Transition
+from dcm_torchrl.modules import QTable
+from dcm_torchrl.objectives import MultiQLoss, StaticCorrelation, TabularQUpdate, make_correlation
+from dcm_torchrl.objectives.correlation import check_row_stochastic, self_weighted, uniform
+
+
+def make(q_values, gamma, alpha, correlation="uniform", **loss_kwargs):
+    q_values = torch.tensor(q_values, dtype=torch.float32)  # [n, S, A]
+    n, S, A = q_values.shape
+    table = QTable(n, S, A)
+    table.table.data.copy_(q_values)
+    loss = MultiQLoss(table, make_correlation(correlation, n), gamma=gamma, **loss_kwargs)
+    return table, loss, TabularQUpdate(loss, alpha=alpha)
+
+
+def transition(obs, action, reward, next_obs, terminated=None, waiting=None, next_waiting=None):
+    obs = torch.tensor(obs)
+    B, n = obs.shape
+    falses = torch.zeros(B, n, dtype=torch.bool)
+    return Transition(
+        observation=obs,
+        waiting=falses if waiting is None else torch.tensor(waiting),
+        action=torch.tensor(action),
+        reward=torch.tensor(reward, dtype=torch.float32),
+        next_observation=torch.tensor(next_obs),
+        next_waiting=falses if next_waiting is None else torch.tensor(next_waiting),
+        terminated=torch.zeros(B, dtype=torch.bool)
+        if terminated is None
+        else torch.tensor(terminated),
+        truncated=torch.zeros(B, dtype=torch.bool),
+        next_position=torch.zeros(B, n, 2, dtype=torch.int64),
+    )
+
+
+def test_one_robot_is_standard_q_learning_eq1():
+    table, _, update = make([[[0.0, 1.0], [2.0, 3.0]]], gamma=0.9, alpha=0.9)
+    update.step(transition([[0]], [[1]], [[5.0]], [[1]]))
+    # y = 5 + 0.9 * max(2, 3) = 7.7 ; Q = 0.1 * 1 + 0.9 * 7.7 = 7.03
+    assert table.table[0, 0, 1].item() == pytest.approx(7.03)
+    expected = torch.tensor([[[0.0, 7.03], [2.0, 3.0]]])
+    assert torch.allclose(table.table.data, expected)
+
+
+def test_one_robot_matches_eq1_over_a_random_trajectory():
+    gen = torch.Generator().manual_seed(0)
+    S, A, alpha, gamma = 6, 3, 0.3, 0.8
+    table, _, update = make(torch.zeros(1, S, A).tolist(), gamma=gamma, alpha=alpha)
+    reference = torch.zeros(S, A)
+    s = 0
+    for _ in range(200):
+        a = int(torch.randint(0, A, (1,), generator=gen))
+        s2 = int(torch.randint(0, S, (1,), generator=gen))
+        r = float(torch.randn(1, generator=gen))
+        reference[s, a] = (1 - alpha) * reference[s, a] + alpha * (r + gamma * reference[s2].max())
+        update.step(transition([[s]], [[a]], [[r]], [[s2]]))
+        s = s2
+    assert torch.allclose(table.table.data[0], reference, atol=1e-5)
+
+
+def test_two_robots_by_hand():
+    q = [[[1.0, 2.0], [3.0, 0.0], [0.0, 0.0]], [[0.0, 4.0], [5.0, 1.0], [0.0, 0.0]]]
+    table, _, update = make(q, gamma=0.9, alpha=0.5)
+    update.step(transition([[0, 1]], [[1, 0]], [[-1.0, 2.0]], [[1, 0]]))
+    # V_0(1) = 3, V_1(0) = 4, mix = 3.5
+    # y_0 = -1 + 0.9 * 3.5 = 2.15 -> 0.5 * 2 + 0.5 * 2.15 = 2.075
+    # y_1 =  2 + 0.9 * 3.5 = 5.15 -> 0.5 * 5 + 0.5 * 5.15 = 5.075
+    assert table.table[0, 0, 1].item() == pytest.approx(2.075)
+    assert table.table[1, 1, 0].item() == pytest.approx(5.075)
+    changed = torch.tensor(q) != table.table.data
+    assert changed.sum() == 2
+
+
+def test_three_robots_by_hand():
+    q = [[[1.0, 0.0], [0.0, 2.0]], [[0.0, 3.0], [1.0, 1.0]], [[6.0, 0.0], [0.0, 0.0]]]
+    table, _, update = make(q, gamma=0.9, alpha=0.9)
+    update.step(transition([[0, 1, 0]], [[0, 1, 0]], [[1.0, -1.0, 0.0]], [[1, 0, 0]]))
+    # V = (2, 3, 6), mix = 11/3, gamma * mix = 3.3 (targets use the values before the update)
+    assert table.table[0, 0, 0].item() == pytest.approx(0.1 * 1 + 0.9 * 4.3)  # 3.97
+    assert table.table[1, 1, 1].item() == pytest.approx(0.1 * 1 + 0.9 * 2.3)  # 2.17
+    assert table.table[2, 0, 0].item() == pytest.approx(0.1 * 6 + 0.9 * 3.3)  # 3.57
+
+
+def test_terminated_does_not_bootstrap():
+    table, _, update = make([[[0.0], [10.0]], [[0.0], [10.0]]], gamma=0.9, alpha=1.0)
+    update.step(transition([[0, 0]], [[0, 0]], [[179.0, 0.0]], [[1, 1]], terminated=[True]))
+    assert table.table[:, 0, 0].tolist() == [179.0, 0.0]
+
+
+def test_duplicate_entries_move_towards_the_mean_target():
+    table, _, update = make([[[0.0, 0.0]]], gamma=0.0, alpha=0.5)
+    stats = update.step(
+        transition([[0], [0], [0]], [[0], [0], [1]], [[10.0], [20.0], [4.0]], [[0], [0], [0]])
+    )
+    # entry (0, 0): mean target 15 -> 0.5 * 15 ; entry (0, 1): 0.5 * 4
+    assert table.table[0, 0].tolist() == [7.5, 2.0]
+    assert stats["entries"].item() == pytest.approx(2.0)  # two distinct entries
+    assert stats["dq_sum"].item() == pytest.approx(9.5)
+
+
+def _waiting_case(mode):
+    # Robot 1 waits in its holding state 2, where its (learned) values are [2, 0].
+    q = [[[0.0, 0.0], [4.0, 0.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0], [2.0, 0.0]]]
+    table, _, update = make(q, gamma=0.5, alpha=1.0, waiting=mode, waiting_reward=-1.0)
+    update.step(
+        transition(
+            [[0, 2]],
+            [[0, 0]],
+            [[-1.0, 0.0]],
+            [[1, 2]],
+            waiting=[[False, True]],
+            next_waiting=[[False, True]],
+        )
+    )
+    return table.table.data
+
+
+def test_waiting_frozen():
+    q = _waiting_case("frozen")
+    assert q[0, 0, 0].item() == pytest.approx(-1 + 0.5 * (4 + 2) / 2)  # holder's V counts
+    assert q[1, 2].tolist() == [2.0, 0.0]  # holder not updated
+
+
+def test_waiting_excluded():
+    q = _waiting_case("excluded")
+    assert q[0, 0, 0].item() == pytest.approx(-1 + 0.5 * 4)  # mix over acting robots only
+    assert q[1, 2].tolist() == [2.0, 0.0]
+
+
+def test_waiting_learn():
+    q = _waiting_case("learn")
+    assert q[0, 0, 0].item() == pytest.approx(-1 + 0.5 * 3)
+    assert q[1, 2, 0].item() == pytest.approx(-1 + 0.5 * 3)  # waiting reward -1, same mix
+
+
+def test_iql_ignores_the_other_robots_values():
+    q = [[[0.0], [1.0]], [[0.0], [100.0]]]
+    table, _, update = make(q, gamma=0.5, alpha=1.0, correlation="identity")
+    update.step(transition([[0, 0]], [[0, 0]], [[0.0, 0.0]], [[1, 1]]))
+    assert table.table[:, 0, 0].tolist() == [0.5, 50.0]
+
+
+def test_iql_and_dcm_coincide_for_one_robot():
+    gen = torch.Generator().manual_seed(3)
+    tables = []
+    for corr in ("uniform", "identity"):
+        table, _, update = make(
+            torch.zeros(1, 5, 2).tolist(), gamma=0.9, alpha=0.9, correlation=corr
+        )
+        g = torch.Generator().manual_seed(3)
+        for _ in range(50):
+            s, s2 = torch.randint(0, 5, (2, 4, 1), generator=g)
+            a = torch.randint(0, 2, (4, 1), generator=g)
+            r = torch.randn(4, 1, generator=g)
+            update.step(transition(s.tolist(), a.tolist(), r.tolist(), s2.tolist()))
+        tables.append(table.table.data)
+    del gen
+    assert torch.equal(tables[0], tables[1])
+
+
+def test_loss_module_forward_and_gradient_step_agree_with_tabular_step():
+    q = [[[1.0, 2.0], [3.0, 0.0], [0.0, 0.0]], [[0.0, 4.0], [5.0, 1.0], [0.0, 0.0]]]
+    table, loss, update = make(q, gamma=0.9, alpha=0.5)
+    td = TensorDict(
+        {
+            ("agents", "observation"): torch.tensor([[0, 1]]),
+            ("agents", "action"): torch.tensor([[1, 0]]),
+            ("agents", "waiting"): torch.zeros(1, 2, dtype=torch.bool),
+            ("next", "agents", "observation"): torch.tensor([[1, 0]]),
+            ("next", "agents", "reward"): torch.tensor([[[-1.0], [2.0]]]),
+            ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
+        },
+        batch_size=[1],
+    )
+    out = loss(td)
+    # delta = (0.15, 0.15): loss = 0.5 * mean(delta^2)
+    assert out["td_error"].tolist()[0] == pytest.approx([0.15, 0.15], abs=1e-5)
+    assert out["loss_value"].item() == pytest.approx(0.5 * 0.15**2, rel=1e-4)
+    out["loss_value"].backward()
+    # d loss / dQ = -delta / (number of updated samples): SGD with lr = alpha * 2 is the tabular step
+    with torch.no_grad():
+        table.table -= 0.5 * 2 * table.table.grad
+    expected = torch.tensor(q)
+    expected[0, 0, 1], expected[1, 1, 0] = 2.075, 5.075
+    assert torch.allclose(table.table.data, expected)
+    del update
+
+
+def test_correlation_matrices():
+    assert torch.allclose(uniform(4), torch.full((4, 4), 0.25))
+    f = self_weighted(3, 0.6)
+    assert torch.allclose(f, torch.tensor([[0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]]))
+    assert self_weighted(1, 0.3).tolist() == [[1.0]]
+    with pytest.raises(ValueError, match="sum to 1"):
+        StaticCorrelation(torch.tensor([[0.5, 0.2], [0.5, 0.5]]))
+    with pytest.raises(ValueError, match="non-negative"):
+        check_row_stochastic(torch.tensor([[1.5, -0.5], [0.5, 0.5]]))
+    with pytest.raises(ValueError, match="unknown correlation 'bogus'"):
+        make_correlation("bogus", 2)
+    # Any row-stochastic matrix is accepted.
+    m = torch.rand(5, 5)
+    StaticCorrelation(m / m.sum(-1, keepdim=True))
+
+
+def test_bad_hyper_parameters_are_rejected():
+    table = QTable(2, 3, 4)
+    with pytest.raises(ValueError, match="gamma"):
+        MultiQLoss(table, make_correlation("uniform", 2), gamma=1.0)
+    with pytest.raises(ValueError, match="waiting"):
+        MultiQLoss(table, make_correlation("uniform", 2), gamma=0.9, waiting="sleep")
+    loss = MultiQLoss(table, make_correlation("uniform", 2), gamma=0.9)
+    with pytest.raises(ValueError, match="alpha"):
+        TabularQUpdate(loss, alpha=0.0)

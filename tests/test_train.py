@@ -1,0 +1,150 @@
+"""The real entry point: runs, files, TensorBoard events, learning, interruption."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from dcm_torchrl.train import CONFIG_DIR
+from dcm_torchrl.trainer import Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config(*overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return OmegaConf.to_object(compose("config", overrides=["progress=false", *overrides]))
+
+
+def read_scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def test_train_py_writes_a_complete_run(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "train.py",
+        "robots=2",
+        "num_envs=8",
+        "total_steps=600",
+        "log_interval=200",
+        "progress=false",
+        f"hydra.run.dir={run_dir}",
+    ]
+    subprocess.run(cmd, cwd=ROOT, check=True, timeout=300)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["completed"] and summary["steps"] == 600 and not summary["interrupted"]
+    assert summary["history"]["step"] == [200, 400, 600]
+    scalars = read_scalars(run_dir)
+    for tag in [
+        "train/captures_per_1000_steps",
+        "train/episode_return",
+        "train/episode_length",
+        "train/dq_mean",
+        "train/dq_abs_mean",
+        "perf/steps_per_second",
+        "train/robot_1/dq_abs_mean",
+    ]:
+        assert tag in scalars, tag
+    assert [s for s, _ in scalars["train/captures_per_1000_steps"]] == [200, 400, 600]
+    table = torch.load(run_dir / "qtable.pt")["table"]
+    assert table.shape == (2, 362, 4) and table.abs().sum() > 0
+    assert table[:, 361].abs().sum() == 0  # frozen holders: the holding state is never updated
+    assert "robots: 2" in (run_dir / "config.yaml").read_text()
+
+
+def test_default_layout_and_overwrite(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "robots=1",
+        "num_envs=2",
+        "total_steps=50",
+        "log_interval=25",
+        "progress=false",
+        "seed=3",
+    ]
+    for _ in range(2):
+        subprocess.run(cmd, cwd=tmp_path, check=True, timeout=300)
+    run_dir = tmp_path / "runs" / "moving_target" / "robots_1" / "dcm" / "seed_3"
+    assert (run_dir / "summary.json").exists()
+    assert (
+        len(list(run_dir.glob("events.out.tfevents.*"))) == 1
+    )  # the first run's events were replaced
+    err = subprocess.run(
+        [*cmd, "exists=error"], cwd=tmp_path, timeout=300, capture_output=True, text=True
+    )
+    assert err.returncode != 0 and "already holds a run" in err.stderr
+
+
+def test_bad_value_fails_before_training(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "algo.alpha=2"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode != 0
+    assert "algo.alpha=2.0 is not allowed; it must be in (0, 1]" in out.stderr
+    assert not (
+        tmp_path / "runs" / "moving_target" / "robots_8" / "dcm" / "seed_0" / "summary.json"
+    ).exists()
+
+
+def test_ctrl_c_keeps_finished_work(tmp_path):
+    run_dir = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "train.py",
+        "robots=2",
+        "num_envs=4",
+        "total_steps=10000000",
+        "log_interval=100",
+        "progress=false",
+        f"hydra.run.dir={run_dir}",
+    ]
+    proc = subprocess.Popen(cmd, cwd=ROOT)
+    deadline = time.time() + 120
+    while not list(run_dir.glob("events.out.tfevents.*")) and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["interrupted"] and not summary["completed"] and summary["steps"] > 0
+    assert (run_dir / "qtable.pt").exists()
+    assert not list(run_dir.glob(".*.tmp"))  # nothing half-written
+
+
+@pytest.mark.parametrize("algo", ["dcm", "iql"])
+def test_two_robots_learn_to_capture(algo):
+    """A real learning check: captures per 1000 steps rise well above the first window."""
+    cfg = config(
+        f"algo={algo}", "robots=2", "num_envs=16", "total_steps=3000", "log_interval=500", "seed=1"
+    )
+    summary = Trainer(cfg).train(run_dir=None)
+    curve = summary["history"]["captures_per_1000_steps"]
+    assert curve[-1] > 80, curve  # a hand-coded chaser makes about 119
+    assert curve[-1] > 1.5 * curve[0], curve
+
+
+def test_training_is_reproducible():
+    cfg = config("robots=2", "num_envs=4", "total_steps=300", "log_interval=100")
+    a, b = Trainer(cfg), Trainer(cfg)
+    a.train(), b.train()
+    assert torch.equal(a.learner.q_table.table, b.learner.q_table.table)
