@@ -7,18 +7,23 @@ defaults:
 
 robots: 8
 seed: 0
-num_envs: 64
+num_envs: 16
 total_steps: 20000
 device: cpu
-log_interval: 1000
+log_interval: 500
 progress: true
 exists: overwrite
 
+# Run layout: runs/<env>/robots_<n>/<algo>/[<other overrides>/]seed_<k>/, so that
+# `tensorboard --logdir runs` overlays runs and variants (e.g. algo.waiting=learn) never collide.
 hydra:
   run:
-    dir: runs/${env.name}/robots_${robots}/${algo.name}/seed_${seed}
+    dir: runs/${env.name}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
   sweep:
     dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${env.name}/robots_${robots}/${algo.name}/seed_${seed}
+    subdir: ${env.name}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
   job:
     chdir: false
+    config:
+      override_dirname:
+        exclude_keys: [env, robots, algo, seed, progress, log_interval, exists, device]

@@ -2,7 +2,10 @@
 
 The algorithms differ only in the formula of their TD error (the loss module and its
 correlation matrix); the table, the batched update and action selection are shared. Registry:
-``ALGORITHMS[name](algo_config, n_agents, n_states, n_actions, device, seed) -> Learner``.
+``ALGORITHMS[name](algo_config, env, seed) -> Learner``.
+
+``chaser`` is no learner but the hand-coded reference policy of the moving-target task, expressed
+as a fixed Q table, so that it runs through the same loop and logs the same curves.
 """
 
 from __future__ import annotations
@@ -11,27 +14,36 @@ from dataclasses import dataclass
 
 import torch
 
-from dcm_torchrl.config import DCMConfig, IQLConfig, TabularQConfig
+from dcm_torchrl.config import ChaserConfig, DCMConfig, IQLConfig, TabularQConfig
+from dcm_torchrl.envs import MultiRobotGridEnv
+from dcm_torchrl.envs.base import Transition
 from dcm_torchrl.modules import BoltzmannPolicy, QTable
 from dcm_torchrl.objectives import MultiQLoss, TabularQUpdate, make_correlation
+
+
+class NoUpdate:
+    """The update of a fixed policy: changes nothing, reports no updated entries."""
+
+    def __init__(self, n_agents: int, device: torch.device):
+        self._zeros = torch.zeros(n_agents, device=device)
+
+    def step(self, t: Transition) -> dict[str, torch.Tensor]:
+        return {"dq_sum": self._zeros, "dq_abs_sum": self._zeros, "entries": self._zeros}
 
 
 @dataclass
 class Learner:
     q_table: QTable
-    loss: MultiQLoss
-    update: TabularQUpdate
+    loss: MultiQLoss | None
+    update: TabularQUpdate | NoUpdate
     policy: BoltzmannPolicy
 
 
-def _tabular_learner(
-    cfg: TabularQConfig, correlation, n_states, n_actions, device, seed
-) -> Learner:
-    n_agents = correlation.n_agents
-    q_table = QTable(n_agents, n_states, n_actions, init=cfg.init_q).to(device)
+def _tabular_learner(cfg: TabularQConfig, correlation, env: MultiRobotGridEnv, seed) -> Learner:
+    q_table = QTable(env.n_robots, env.n_states, env.n_actions, init=cfg.init_q).to(env.device)
     loss = MultiQLoss(
         q_table,
-        correlation.to(device),
+        correlation.to(env.device),
         gamma=cfg.gamma,
         waiting=cfg.waiting,
         waiting_reward=cfg.waiting_reward,
@@ -40,25 +52,37 @@ def _tabular_learner(
         q_table=q_table,
         loss=loss,
         update=TabularQUpdate(loss, alpha=cfg.alpha),
-        policy=BoltzmannPolicy(cfg.temperature, seed=seed, device=device),
+        policy=BoltzmannPolicy(cfg.temperature, seed=seed, device=env.device),
     )
 
 
-def build_dcm(cfg: DCMConfig, n_agents, n_states, n_actions, device, seed) -> Learner:
-    correlation = make_correlation(cfg.correlation, n_agents, self_weight=cfg.self_weight)
-    return _tabular_learner(cfg, correlation, n_states, n_actions, device, seed)
+def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+    correlation = make_correlation(cfg.correlation, env.n_robots, self_weight=cfg.self_weight)
+    return _tabular_learner(cfg, correlation, env, seed)
 
 
-def build_iql(cfg: IQLConfig, n_agents, n_states, n_actions, device, seed) -> Learner:
-    return _tabular_learner(
-        cfg, make_correlation("identity", n_agents), n_states, n_actions, device, seed
+def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+    return _tabular_learner(cfg, make_correlation("identity", env.n_robots), env, seed)
+
+
+def build_chaser(cfg: ChaserConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+    if not hasattr(env, "chaser_values"):
+        raise ValueError(
+            f"algo=chaser is a reference policy of env=moving_target, not of {type(env).__name__}"
+        )
+    q_table = QTable(env.n_robots, env.n_states, env.n_actions).to(env.device)
+    q_table.table.data.copy_(env.chaser_values().expand_as(q_table.table))
+    # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
+    policy = BoltzmannPolicy(1e-3, seed=seed, device=env.device)
+    return Learner(
+        q_table=q_table, loss=None, update=NoUpdate(env.n_robots, env.device), policy=policy
     )
 
 
-ALGORITHMS = {"dcm": build_dcm, "iql": build_iql}
+ALGORITHMS = {"dcm": build_dcm, "iql": build_iql, "chaser": build_chaser}
 
 
-def build_learner(cfg, n_agents: int, n_states: int, n_actions: int, device, seed: int) -> Learner:
+def build_learner(cfg, env: MultiRobotGridEnv, seed: int) -> Learner:
     if cfg.name not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {cfg.name!r}; choose one of {sorted(ALGORITHMS)}")
-    return ALGORITHMS[cfg.name](cfg, n_agents, n_states, n_actions, torch.device(device), seed)
+    return ALGORITHMS[cfg.name](cfg, env, seed)

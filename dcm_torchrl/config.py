@@ -40,6 +40,9 @@ class MovingTargetConfig:
     bump_reward: float = -90.0  # reward of a move off the grid (the robot stays)
     grab_reward: float = 180.0  # bonus for grabbing the target
     target_moves: bool = True  # False: the target never moves (a sanity-check variant)
+    holding_state: str = (
+        "separate"  # holders' state: "separate" index, or "shared" with offset (0,0)
+    )
 
     def __post_init__(self):
         _check(
@@ -49,6 +52,7 @@ class MovingTargetConfig:
             self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
         )
         _check_choice("env.observation", self.observation, ("relative", "absolute"))
+        _check_choice("env.holding_state", self.holding_state, ("separate", "shared"))
 
 
 # ---------------------------------------------------------------------------- algorithms
@@ -102,6 +106,13 @@ class IQLConfig(TabularQConfig):
     name: str = "iql"
 
 
+@dataclass
+class ChaserConfig:
+    """Reference policy of the moving target: every robot steps to reduce its distance to it."""
+
+    name: str = "chaser"
+
+
 # ---------------------------------------------------------------------------- the run
 @dataclass
 class TrainConfig:
@@ -111,10 +122,10 @@ class TrainConfig:
     algo: Any = MISSING
     robots: int = 8  # number of robots n (the paper uses 2, 4, 8)
     seed: int = 0  # seeds the environments and action selection
-    num_envs: int = 64  # environments in lockstep feeding one shared set of Q tables
+    num_envs: int = 16  # environments in lockstep feeding one shared set of Q tables
     total_steps: int = 20_000  # joint steps per environment
     device: str = "cpu"  # torch device: cpu, cuda, cuda:1, ...
-    log_interval: int = 1000  # steps per environment between TensorBoard points
+    log_interval: int = 500  # steps per environment between TensorBoard points
     progress: bool = True  # show a progress bar
     exists: str = "overwrite"  # an existing run directory: overwrite | error
 
@@ -133,7 +144,7 @@ class TrainConfig:
 
 #: Registries: config name -> schema.
 ENV_CONFIGS: dict[str, type] = {"moving_target": MovingTargetConfig}
-ALGO_CONFIGS: dict[str, type] = {"dcm": DCMConfig, "iql": IQLConfig}
+ALGO_CONFIGS: dict[str, type] = {"dcm": DCMConfig, "iql": IQLConfig, "chaser": ChaserConfig}
 
 
 def register_configs() -> None:

@@ -21,8 +21,9 @@ def run(cfg: DictConfig) -> dict:
     from dcm_torchrl.trainer import Trainer
 
     config = OmegaConf.to_object(cfg)  # dataclasses: __post_init__ validates every value
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
-    return Trainer(config).train(run_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    return Trainer(config).train(run_dir, variant=hydra_cfg.job.override_dirname)
 
 
 @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)

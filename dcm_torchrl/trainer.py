@@ -68,14 +68,7 @@ class Trainer:
         self.env = make_env(
             cfg.env, n_robots=cfg.robots, num_envs=cfg.num_envs, device=self.device, seed=cfg.seed
         )
-        self.learner = build_learner(
-            cfg.algo,
-            cfg.robots,
-            self.env.n_states,
-            self.env.n_actions,
-            self.device,
-            seed=cfg.seed + POLICY_SEED_OFFSET,
-        )
+        self.learner = build_learner(cfg.algo, self.env, seed=cfg.seed + POLICY_SEED_OFFSET)
         self.metrics = TrainingMetrics(cfg.num_envs, cfg.robots, self.env.success_name, self.device)
         self.step_count = 0
         self.history: dict[str, list[float]] = {}
@@ -94,8 +87,12 @@ class Trainer:
         self.step_count += 1
         return t
 
-    def train(self, run_dir: str | Path | None = None) -> dict:
-        """Runs ``total_steps`` joint steps, logging to ``run_dir`` (nothing is written if None)."""
+    def train(self, run_dir: str | Path | None = None, variant: str = "") -> dict:
+        """Runs ``total_steps`` joint steps, logging to ``run_dir`` (nothing is written if None).
+
+        ``variant`` names what sets this run apart from its algorithm's defaults (Hydra's
+        override dirname, e.g. ``"algo.waiting=learn"``); comparisons group runs by it.
+        """
         cfg = self.cfg
         run_dir = Path(run_dir) if run_dir is not None else None
         writer = None
@@ -127,7 +124,7 @@ class Trainer:
         finally:
             if progress is not None:
                 progress.close()
-            summary = self._summary(time.perf_counter() - start, interrupted)
+            summary = self._summary(time.perf_counter() - start, interrupted, variant)
             if run_dir is not None:
                 writer.close()
                 save_torch(run_dir / "qtable.pt", self.learner.q_table.state_dict())
@@ -161,7 +158,7 @@ class Trainer:
         cfg = asdict(self.cfg)
         return cfg
 
-    def _summary(self, wall_time: float, interrupted: bool) -> dict:
+    def _summary(self, wall_time: float, interrupted: bool, variant: str) -> dict:
         cfg = self.cfg
         success_key = f"{self.env.success_name}_per_1000_steps"
         curve = self.history.get(success_key, [])
@@ -169,6 +166,8 @@ class Trainer:
         return {
             "env": cfg.env.name,
             "algo": cfg.algo.name,
+            "variant": variant,
+            "label": f"{cfg.algo.name}[{variant}]" if variant else cfg.algo.name,
             "robots": cfg.robots,
             "seed": cfg.seed,
             "num_envs": cfg.num_envs,

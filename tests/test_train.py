@@ -80,8 +80,9 @@ def test_default_layout_and_overwrite(tmp_path):
     ]
     for _ in range(2):
         subprocess.run(cmd, cwd=tmp_path, check=True, timeout=300)
-    run_dir = tmp_path / "runs" / "moving_target" / "robots_1" / "dcm" / "seed_3"
-    assert (run_dir / "summary.json").exists()
+    run_dir = tmp_path / "runs/moving_target/robots_1/dcm/num_envs=2,total_steps=50/seed_3"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["label"] == "dcm[num_envs=2,total_steps=50]"
     assert (
         len(list(run_dir.glob("events.out.tfevents.*"))) == 1
     )  # the first run's events were replaced
@@ -148,3 +149,27 @@ def test_training_is_reproducible():
     a, b = Trainer(cfg), Trainer(cfg)
     a.train(), b.train()
     assert torch.equal(a.learner.q_table.table, b.learner.q_table.table)
+
+
+def test_shared_holding_state_changes_nothing_when_holders_are_frozen():
+    """Under waiting=frozen nobody ever updates the holders' entry, shared or separate."""
+    runs = []
+    for holding in ("separate", "shared"):
+        cfg = config(
+            "robots=3",
+            "num_envs=8",
+            "total_steps=400",
+            "log_interval=100",
+            f"env.holding_state={holding}",
+        )
+        runs.append(Trainer(cfg).train()["history"]["captures_per_1000_steps"])
+    assert runs[0] == runs[1]
+
+
+def test_absolute_observation_trains():
+    cfg = config(
+        "robots=2", "num_envs=8", "total_steps=200", "log_interval=100", "env.observation=absolute"
+    )
+    trainer = Trainer(cfg)
+    trainer.train()
+    assert trainer.learner.q_table.table.shape == (2, 10_001, 4)

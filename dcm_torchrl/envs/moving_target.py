@@ -9,6 +9,7 @@ from dcm_torchrl.envs import grid
 from dcm_torchrl.envs.base import MultiRobotGridEnv, State
 
 OBSERVATIONS = ("relative", "absolute")
+HOLDING_STATES = ("separate", "shared")
 
 
 class MovingTargetEnv(MultiRobotGridEnv):
@@ -36,7 +37,9 @@ class MovingTargetEnv(MultiRobotGridEnv):
 
     The holding state is an index no searching robot ever has. This matters for DCM-MultiQ: if a
     holder shared an index with a searching robot (e.g. offset (0, 0)), the holders' values in the
-    ``1/n`` mix would come from a trained entry, and DCM barely learns (see ``docs/algorithm.md``).
+    ``1/n`` mix would come from a trained entry, and DCM barely learns (see ``docs/results.md``).
+    ``holding_state="shared"`` reproduces that pitfall: holders then observe what a robot on the
+    target's cell would (offset (0, 0), or their own cell and the target's).
 
     Keys: those of :class:`~dcm_torchrl.envs.base.MultiRobotGridEnv`, with ``waiting`` meaning
     "holds the target", plus ``"target_position"`` ``[B, 2]`` int64.
@@ -64,6 +67,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
         bump_reward: float = -90.0,
         grab_reward: float = 180.0,
         target_moves: bool = True,
+        holding_state: str = "separate",
         device: torch.device | str = "cpu",
         seed: int | None = None,
     ):
@@ -71,6 +75,11 @@ class MovingTargetEnv(MultiRobotGridEnv):
             raise ValueError(f"grid_size must be >= 2, got {grid_size}")
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+        if holding_state not in HOLDING_STATES:
+            raise ValueError(
+                f"holding_state must be one of {HOLDING_STATES}, got {holding_state!r}"
+            )
+        self.shared_holding_state = holding_state == "shared"
         self.grid_size = grid_size
         self.observation_mode = observation
         self.step_reward = float(step_reward)
@@ -146,6 +155,32 @@ class MovingTargetEnv(MultiRobotGridEnv):
         terminated = holding.all(-1)  # [B] capture
         return {"position": position, "target": target, "waiting": holding}, reward, terminated
 
+    def chaser_values(self) -> torch.Tensor:
+        """A hand-coded chaser as a fixed Q table ``[S, A]``: 1 for good moves, 0 otherwise.
+
+        A good move closes the gap along the axis where the target is farther away (both axes
+        when the gaps are equal). Greedy action selection with random tie-breaking on this table
+        (Boltzmann at a tiny temperature) is the reference policy "each robot steps to reduce its
+        distance to the target"; closing the larger gap first catches a moving target more often
+        (about 119 captures per 1000 steps with 2 robots) than any distance-reducing move (113).
+        """
+        G = self.grid_size
+        move = self.move_table[: grid.N_MOVES]  # [A, 2]
+        if self.observation_mode == "relative":
+            span = torch.arange(-(G - 1), G, device=self.device)
+            offset = torch.cartesian_prod(span, span)  # [S-1, 2] target minus robot
+        else:
+            cells = grid.cell_position(torch.arange(G * G, device=self.device), G)  # [C, 2]
+            own, target = cells.repeat_interleave(G * G, 0), cells.repeat(G * G, 1)
+            offset = target - own  # [S-1, 2]
+        gap = offset.abs()  # [S-1, 2]
+        larger = gap >= gap.flip(-1)  # [S-1, 2] per axis: is this the (or a) larger gap?
+        closes = (offset.unsqueeze(1) - move).abs() < gap.unsqueeze(1)  # [S-1, A, 2] per axis
+        good = (closes & larger.unsqueeze(1)).any(-1)  # [S-1, A]
+        values = torch.zeros(self.n_states, grid.N_MOVES, device=self.device)
+        values[: self.holding_state] = good.float()
+        return values  # [S, A]
+
     def _observe(self, state: State) -> torch.Tensor:
         position, target, holding = state["position"], state["target"], state["waiting"]
         G = self.grid_size
@@ -155,4 +190,6 @@ class MovingTargetEnv(MultiRobotGridEnv):
         else:
             own = grid.cell_index(position, G)  # [B, n]
             index = own * (G * G) + grid.cell_index(target, G).unsqueeze(-1)
+        if self.shared_holding_state:
+            return index  # holders look like a searching robot standing on the target
         return index.masked_fill(holding, self.holding_state)  # [B, n]

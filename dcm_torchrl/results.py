@@ -1,0 +1,148 @@
+"""Reading finished runs back and comparing them: tables and learning-curve plots.
+
+A run is any directory with a ``summary.json`` written by the trainer. Runs are grouped by
+``(env, robots, label)``, where ``label`` is the algorithm plus whatever overrides set the run
+apart (e.g. ``dcm[algo.waiting=learn]``); the seeds of a group are its samples.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from dcm_torchrl.stats import bootstrap_mean_band, stratified_bootstrap_ci
+
+
+@dataclass
+class RunGroup:
+    env: str
+    robots: int
+    label: str
+    metric: str
+    steps: list[int] = field(default_factory=list)
+    curves: list[list[float]] = field(default_factory=list)  # one per seed
+    finals: list[float] = field(default_factory=list)  # one per seed
+    seeds: list[int] = field(default_factory=list)
+
+
+def find_summaries(paths) -> list[dict]:
+    """Every ``summary.json`` under ``paths`` (files or directories), with its directory."""
+    found = []
+    for path in map(Path, paths):
+        files = [path] if path.is_file() else sorted(path.rglob("summary.json"))
+        for f in files:
+            summary = json.loads(f.read_text())
+            summary["run_dir"] = str(f.parent)
+            found.append(summary)
+    return found
+
+
+def final_value(curve: list[float], fraction: float) -> float:
+    """Mean of the last ``fraction`` of a learning curve (at least one point)."""
+    tail = curve[-max(1, round(len(curve) * fraction)) :]
+    return sum(tail) / len(tail)
+
+
+def group_runs(
+    summaries: list[dict], metric: str | None = None, final_fraction: float = 0.1
+) -> list[RunGroup]:
+    groups: dict[tuple, RunGroup] = {}
+    for s in summaries:
+        if not s.get("completed", False):
+            continue
+        key_metric = metric or s["success_metric"]
+        history = s["history"]
+        if key_metric not in history:
+            raise KeyError(
+                f"metric {key_metric!r} not in {s['run_dir']}/summary.json; have {sorted(history)}"
+            )
+        key = (s["env"], s["robots"], s.get("label", s["algo"]))
+        g = groups.setdefault(key, RunGroup(*key, metric=key_metric))
+        curve = history[key_metric]
+        if g.steps and history["step"] != g.steps:
+            raise ValueError(
+                f"runs of {key} log at different steps; compare runs of the same length"
+            )
+        g.steps = history["step"]
+        g.curves.append(curve)
+        g.finals.append(final_value(curve, final_fraction))
+        g.seeds.append(s["seed"])
+    return [groups[k] for k in sorted(groups)]
+
+
+def table_rows(groups: list[RunGroup]) -> list[dict]:
+    rows = []
+    for g in groups:
+        finals = torch.tensor(g.finals, dtype=torch.float64)
+        point, low, high = stratified_bootstrap_ci(finals)
+        rows.append(
+            {
+                "env": g.env,
+                "robots": g.robots,
+                "label": g.label,
+                "seeds": len(g.finals),
+                "metric": g.metric,
+                "iqm": point,
+                "ci_low": low,
+                "ci_high": high,
+                "mean": finals.mean().item(),
+                "std": finals.std().item() if len(finals) > 1 else 0.0,
+            }
+        )
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """A markdown table of final performance."""
+    lines = [
+        "| env | robots | algorithm | seeds | final IQM [95% CI] | mean ± std |",
+        "|---|---:|---|---:|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['robots']} | {r['label']} | {r['seeds']} | "
+            f"{r['iqm']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r['mean']:.1f} ± {r['std']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:
+    """Learning curves, one panel per (env, robots), mean over seeds with a 95 % bootstrap band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dcm_torchrl.io import atomic_write
+
+    panels = defaultdict(list)
+    for g in groups:
+        panels[(g.env, g.robots)].append(g)
+    keys = sorted(panels)
+    fig, axes = plt.subplots(
+        1, len(keys), figsize=(5 * len(keys), 3.8), squeeze=False, sharey=False
+    )
+    labels = sorted({g.label for g in groups})
+    colors = {label: plt.cm.tab10(i % 10) for i, label in enumerate(labels)}
+    for ax, key in zip(axes[0], keys, strict=True):
+        for g in panels[key]:
+            mean, low, high = bootstrap_mean_band(torch.tensor(g.curves))
+            ax.plot(
+                g.steps, mean.numpy(), color=colors[g.label], label=f"{g.label} (n={len(g.curves)})"
+            )
+            ax.fill_between(g.steps, low.numpy(), high.numpy(), color=colors[g.label], alpha=0.2)
+        ax.set_title(f"{key[0]}, {key[1]} robots")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(panels[key][0].metric.replace("_", " "))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
+    plt.close(fig)
+    return path

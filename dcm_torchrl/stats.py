@@ -1,0 +1,66 @@
+"""Robust aggregate statistics over seeds (after Agarwal et al., 2021, "rliable").
+
+With a handful of seeds a mean is fragile and a median is noisy; the interquartile mean (IQM,
+the mean of the middle 50 %) is the recommended point estimate, with percentile confidence
+intervals from a *stratified* bootstrap: runs are resampled with replacement within each task
+(here, each robot count), never across tasks.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def trimmed_mean(x: torch.Tensor, proportion: float = 0.25) -> torch.Tensor:
+    """Mean along the last dim after cutting ``int(proportion * k)`` values from each end.
+
+    Same convention as ``scipy.stats.trim_mean`` (used by rliable's IQM).
+    """
+    k = x.shape[-1]
+    cut = int(proportion * k)
+    kept = x.sort(-1).values[..., cut : k - cut]
+    return kept.mean(-1)
+
+
+def iqm(x: torch.Tensor) -> torch.Tensor:
+    """Interquartile mean along the last dim."""
+    return trimmed_mean(x, 0.25)
+
+
+def stratified_bootstrap_ci(
+    scores: torch.Tensor,
+    statistic=iqm,
+    reps: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """Point estimate and percentile CI of ``statistic`` over ``scores [tasks, runs]``.
+
+    Each bootstrap replicate resamples the runs of every task independently (stratified), then
+    applies ``statistic`` to all resampled scores together.
+    """
+    scores = torch.as_tensor(scores, dtype=torch.float64)
+    if scores.ndim == 1:
+        scores = scores.unsqueeze(0)
+    tasks, runs = scores.shape
+    gen = torch.Generator().manual_seed(seed)
+    index = torch.randint(0, runs, (reps, tasks, runs), generator=gen)  # [R, T, N]
+    resampled = scores.unsqueeze(0).expand(reps, tasks, runs).gather(-1, index)
+    replicates = statistic(resampled.reshape(reps, tasks * runs))  # [R]
+    q = torch.tensor([(1 - confidence) / 2, 1 - (1 - confidence) / 2], dtype=torch.float64)
+    low, high = torch.quantile(replicates, q).tolist()
+    return float(statistic(scores.reshape(1, -1))[0]), low, high
+
+
+def bootstrap_mean_band(
+    curves: torch.Tensor, reps: int = 1000, confidence: float = 0.95, seed: int = 0
+):
+    """Mean curve and percentile band of the mean across seeds, ``curves [runs, points]``."""
+    curves = torch.as_tensor(curves, dtype=torch.float64)
+    runs = curves.shape[0]
+    gen = torch.Generator().manual_seed(seed)
+    index = torch.randint(0, runs, (reps, runs), generator=gen)
+    means = curves[index].mean(1)  # [R, points]
+    q = torch.tensor([(1 - confidence) / 2, 1 - (1 - confidence) / 2], dtype=torch.float64)
+    low, high = torch.quantile(means, q, dim=0)
+    return curves.mean(0), low, high

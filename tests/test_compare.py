@@ -1,0 +1,72 @@
+"""A real (tiny) Hydra multirun, then scripts/compare.py on its output."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from dcm_torchrl.stats import iqm, stratified_bootstrap_ci, trimmed_mean
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_multirun_then_compare(tmp_path):
+    sweep = tmp_path / "sweep"
+    subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            "-m",
+            "algo=dcm,iql",
+            "robots=1,2",
+            "seed=0,1",
+            "num_envs=4",
+            "total_steps=200",
+            "log_interval=50",
+            "progress=false",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=ROOT,
+        check=True,
+        timeout=600,
+        capture_output=True,
+    )
+    summaries = sorted(sweep.rglob("summary.json"))
+    assert len(summaries) == 8
+    assert (
+        sweep / "moving_target/robots_2/iql/num_envs=4,total_steps=200/seed_1/summary.json"
+    ).exists()
+    out = subprocess.run(
+        [sys.executable, "scripts/compare.py", str(sweep), "--out", str(tmp_path / "cmp")],
+        cwd=ROOT,
+        check=True,
+        timeout=300,
+        capture_output=True,
+        text=True,
+    )
+    assert "| moving_target | 2 | iql[num_envs=4,total_steps=200] | 2 |" in out.stdout
+    rows = json.loads((tmp_path / "cmp" / "table.json").read_text())
+    assert len(rows) == 4 and all(r["seeds"] == 2 for r in rows)
+    png = (tmp_path / "cmp" / "curves.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_iqm_matches_scipy_convention():
+    x = torch.tensor([1.0, 2.0, 3.0, 4.0, 100.0, 6.0, 7.0, 8.0])
+    # 8 values: cut int(0.25 * 8) = 2 from each end -> mean(3, 4, 6, 7) = 5
+    assert iqm(x).item() == pytest.approx(5.0)
+    assert trimmed_mean(torch.tensor([1.0, 2.0, 30.0]), 0.25).item() == pytest.approx(11.0)  # cut 0
+
+
+def test_stratified_bootstrap_resamples_within_tasks():
+    # Two tasks with constant scores: every replicate keeps one value from each task -> no spread.
+    scores = torch.tensor([[1.0, 1.0, 1.0, 1.0], [5.0, 5.0, 5.0, 5.0]])
+    point, low, high = stratified_bootstrap_ci(scores, statistic=lambda s: s.mean(-1))
+    assert point == low == high == pytest.approx(3.0)
+    point, low, high = stratified_bootstrap_ci(torch.arange(20.0), reps=4000)
+    assert low < point < high and point == pytest.approx(iqm(torch.arange(20.0)).item())
