@@ -14,14 +14,14 @@ log_interval: 500
 progress: true
 exists: overwrite
 
-# Run layout: runs/<env>/robots_<n>/<algo>/[<other overrides>/]seed_<k>/, so that
+# Run layout: runs/<env config>/robots_<n>/<algo>/[<other overrides>/]seed_<k>/, so that
 # `tensorboard --logdir runs` overlays runs and variants (e.g. algo.waiting=learn) never collide.
 hydra:
   run:
-    dir: runs/${env.name}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
+    dir: runs/${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
   sweep:
     dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${env.name}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
+    subdir: ${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
   job:
     chdir: false
     config:

@@ -4,8 +4,9 @@ The algorithms differ only in the formula of their TD error (the loss module and
 correlation matrix); the table, the batched update and action selection are shared. Registry:
 ``ALGORITHMS[name](algo_config, env, seed) -> Learner``.
 
-``chaser`` is no learner but the hand-coded reference policy of the moving-target task, expressed
-as a fixed Q table, so that it runs through the same loop and logs the same curves.
+``reference`` is no learner but the env's hand-coded policy (the chaser of the moving target, the
+BFS policy of box pushing), expressed as a fixed Q table ``env.reference_values()``, so that it
+runs through the same loop and logs the same curves.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from dcm_torchrl.config import ChaserConfig, DCMConfig, IQLConfig, TabularQConfig
+from dcm_torchrl.config import DCMConfig, IQLConfig, ReferenceConfig, TabularQConfig
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.envs.base import Transition
 from dcm_torchrl.modules import BoltzmannPolicy, QTable
@@ -65,13 +66,12 @@ def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
     return _tabular_learner(cfg, make_correlation("identity", env.n_robots), env, seed)
 
 
-def build_chaser(cfg: ChaserConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
-    if not hasattr(env, "chaser_values"):
-        raise ValueError(
-            f"algo=chaser is a reference policy of env=moving_target, not of {type(env).__name__}"
-        )
+def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+    if not hasattr(env, "reference_values"):
+        raise ValueError(f"algo=reference: {type(env).__name__} has no hand-coded reference policy")
+    env.reset()  # the reference may depend on the episode layout (the box's cell)
     q_table = QTable(env.n_robots, env.n_states, env.n_actions).to(env.device)
-    q_table.table.data.copy_(env.chaser_values().expand_as(q_table.table))
+    q_table.table.data.copy_(env.reference_values().expand_as(q_table.table))
     # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
     policy = BoltzmannPolicy(1e-3, seed=seed, device=env.device)
     return Learner(
@@ -79,7 +79,7 @@ def build_chaser(cfg: ChaserConfig, env: MultiRobotGridEnv, seed: int) -> Learne
     )
 
 
-ALGORITHMS = {"dcm": build_dcm, "iql": build_iql, "chaser": build_chaser}
+ALGORITHMS = {"dcm": build_dcm, "iql": build_iql, "reference": build_reference}
 
 
 def build_learner(cfg, env: MultiRobotGridEnv, seed: int) -> Learner:

@@ -14,6 +14,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from dcm_torchrl.envs.box_pushing import DEFAULT_LAYOUT
+from dcm_torchrl.envs.layout import box_candidates, parse_layout
 from dcm_torchrl.objectives.correlation import CORRELATIONS
 from dcm_torchrl.objectives.multiq import WAITING_MODES
 
@@ -40,9 +42,6 @@ class MovingTargetConfig:
     bump_reward: float = -90.0  # reward of a move off the grid (the robot stays)
     grab_reward: float = 180.0  # bonus for grabbing the target
     target_moves: bool = True  # False: the target never moves (a sanity-check variant)
-    holding_state: str = (
-        "separate"  # holders' state: "separate" index, or "shared" with offset (0,0)
-    )
 
     def __post_init__(self):
         _check(
@@ -52,7 +51,31 @@ class MovingTargetConfig:
             self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
         )
         _check_choice("env.observation", self.observation, ("relative", "absolute"))
-        _check_choice("env.holding_state", self.holding_state, ("separate", "shared"))
+
+
+@dataclass
+class BoxPushingConfig:
+    """Paper case study 1: find a box, then push it to the exit together (see docs/environments.md)."""
+
+    name: str = "box_pushing"
+    layout: str = DEFAULT_LAYOUT  # ASCII map: '#' wall, 'S' start, 'E' exit, '.' free
+    max_steps: int = 500  # truncate an episode after this many steps
+    step_reward: float = -1.0  # ordinary move, and a successful push
+    bump_reward: float = -90.0  # search: a move into a wall or off the grid (the robot stays)
+    find_reward: float = 180.0  # search: entering the box's cell
+    disagree_reward: float = -90.0  # push: the robots chose different directions
+    blocked_reward: float = -90.0  # push: all agreed, but a wall or the edge blocks the box
+    exit_reward: float = 180.0  # push: the box reaches the exit (the task is finished)
+    redraw_box: bool = False  # True: a new box cell every episode (else one per run)
+
+    def __post_init__(self):
+        _check(
+            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
+        )
+        try:
+            box_candidates(parse_layout(self.layout))
+        except ValueError as err:
+            raise ValueError(f"env.layout is not a valid map: {err}") from None
 
 
 # ---------------------------------------------------------------------------- algorithms
@@ -107,10 +130,10 @@ class IQLConfig(TabularQConfig):
 
 
 @dataclass
-class ChaserConfig:
-    """Reference policy of the moving target: every robot steps to reduce its distance to it."""
+class ReferenceConfig:
+    """The env's hand-coded policy: the chaser (moving target) or BFS (box pushing)."""
 
-    name: str = "chaser"
+    name: str = "reference"
 
 
 # ---------------------------------------------------------------------------- the run
@@ -143,8 +166,11 @@ class TrainConfig:
 
 
 #: Registries: config name -> schema.
-ENV_CONFIGS: dict[str, type] = {"moving_target": MovingTargetConfig}
-ALGO_CONFIGS: dict[str, type] = {"dcm": DCMConfig, "iql": IQLConfig, "chaser": ChaserConfig}
+ENV_CONFIGS: dict[str, type] = {
+    "moving_target": MovingTargetConfig,
+    "box_pushing": BoxPushingConfig,
+}
+ALGO_CONFIGS: dict[str, type] = {"dcm": DCMConfig, "iql": IQLConfig, "reference": ReferenceConfig}
 
 
 def register_configs() -> None:

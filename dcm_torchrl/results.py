@@ -25,7 +25,8 @@ class RunGroup:
     metric: str
     steps: list[int] = field(default_factory=list)
     curves: list[list[float]] = field(default_factory=list)  # one per seed
-    finals: list[float] = field(default_factory=list)  # one per seed
+    finals: list[float] = field(default_factory=list)  # one per seed: mean of the curve's tail
+    means: list[float] = field(default_factory=list)  # one per seed: mean of the whole curve
     seeds: list[int] = field(default_factory=list)
 
 
@@ -70,6 +71,7 @@ def group_runs(
         g.steps = history["step"]
         g.curves.append(curve)
         g.finals.append(final_value(curve, final_fraction))
+        g.means.append(sum(curve) / len(curve))
         g.seeds.append(s["seed"])
     return [groups[k] for k in sorted(groups)]
 
@@ -79,6 +81,9 @@ def table_rows(groups: list[RunGroup]) -> list[dict]:
     for g in groups:
         finals = torch.tensor(g.finals, dtype=torch.float64)
         point, low, high = stratified_bootstrap_ci(finals)
+        run_point, run_low, run_high = stratified_bootstrap_ci(
+            torch.tensor(g.means, dtype=torch.float64)
+        )
         rows.append(
             {
                 "env": g.env,
@@ -91,21 +96,25 @@ def table_rows(groups: list[RunGroup]) -> list[dict]:
                 "ci_high": high,
                 "mean": finals.mean().item(),
                 "std": finals.std().item() if len(finals) > 1 else 0.0,
+                "run_iqm": run_point,
+                "run_ci_low": run_low,
+                "run_ci_high": run_high,
             }
         )
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
-    """A markdown table of final performance."""
+    """A markdown table: final performance, and the mean over the whole run (learning speed)."""
     lines = [
-        "| env | robots | algorithm | seeds | final IQM [95% CI] | mean ± std |",
-        "|---|---:|---|---:|---|---|",
+        "| env | robots | algorithm | seeds | final IQM [95% CI] | final mean ± std | whole-run IQM [95% CI] |",
+        "|---|---:|---|---:|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['robots']} | {r['label']} | {r['seeds']} | "
-            f"{r['iqm']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r['mean']:.1f} ± {r['std']:.1f} |"
+            f"{r['iqm']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r['mean']:.1f} ± {r['std']:.1f} | "
+            f"{r['run_iqm']:.1f} [{r['run_ci_low']:.1f}, {r['run_ci_high']:.1f}] |"
         )
     return "\n".join(lines)
 
@@ -131,10 +140,10 @@ def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:
     for ax, key in zip(axes[0], keys, strict=True):
         for g in panels[key]:
             mean, low, high = bootstrap_mean_band(torch.tensor(g.curves))
-            ax.plot(
-                g.steps, mean.numpy(), color=colors[g.label], label=f"{g.label} (n={len(g.curves)})"
-            )
-            ax.fill_between(g.steps, low.numpy(), high.numpy(), color=colors[g.label], alpha=0.2)
+            reference = g.label == "reference"
+            style = {"linestyle": "--", "color": "0.3"} if reference else {"color": colors[g.label]}
+            ax.plot(g.steps, mean.numpy(), label=f"{g.label} (n={len(g.curves)})", **style)
+            ax.fill_between(g.steps, low.numpy(), high.numpy(), color=style["color"], alpha=0.2)
         ax.set_title(f"{key[0]}, {key[1]} robots")
         ax.set_xlabel("environment steps")
         ax.set_ylabel(panels[key][0].metric.replace("_", " "))

@@ -23,7 +23,11 @@ def run(cfg: DictConfig) -> dict:
     config = OmegaConf.to_object(cfg)  # dataclasses: __post_init__ validates every value
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
-    return Trainer(config).train(run_dir, variant=hydra_cfg.job.override_dirname)
+    return Trainer(config).train(
+        run_dir,
+        variant=hydra_cfg.job.override_dirname,
+        env_label=hydra_cfg.runtime.choices.get("env"),
+    )
 
 
 @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)

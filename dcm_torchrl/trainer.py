@@ -87,12 +87,16 @@ class Trainer:
         self.step_count += 1
         return t
 
-    def train(self, run_dir: str | Path | None = None, variant: str = "") -> dict:
+    def train(
+        self, run_dir: str | Path | None = None, variant: str = "", env_label: str | None = None
+    ) -> dict:
         """Runs ``total_steps`` joint steps, logging to ``run_dir`` (nothing is written if None).
 
         ``variant`` names what sets this run apart from its algorithm's defaults (Hydra's
         override dirname, e.g. ``"algo.waiting=learn"``); comparisons group runs by it.
+        ``env_label`` names the env config (e.g. ``box_pushing_rooms``; default ``env.name``).
         """
+        self.env_label = env_label or self.cfg.env.name
         cfg = self.cfg
         run_dir = Path(run_dir) if run_dir is not None else None
         writer = None
@@ -164,7 +168,7 @@ class Trainer:
         curve = self.history.get(success_key, [])
         tail = curve[-max(1, len(curve) // 10) :]  # last 10 % of the windows
         return {
-            "env": cfg.env.name,
+            "env": self.env_label,
             "algo": cfg.algo.name,
             "variant": variant,
             "label": f"{cfg.algo.name}[{variant}]" if variant else cfg.algo.name,

@@ -3,8 +3,9 @@
     python scripts/compare.py runs/sweeps/2026-12-13_15-00-00 [--metric captures_per_1000_steps]
 
 Reads every ``summary.json`` below the given directories, groups runs by (env, robots,
-algorithm variant), prints a markdown table (interquartile mean over seeds with a 95 %
-stratified-bootstrap confidence interval, and mean ± std) and writes ``table.md``,
+algorithm variant), prints a markdown table (final performance: interquartile mean over seeds with a 95 %
+stratified-bootstrap confidence interval, and mean ± std; learning speed: the same IQM of
+each run's mean over its whole curve) and writes ``table.md``,
 ``table.json`` and ``curves.png`` into ``--out`` (default: ``<first dir>/compare``).
 """
 

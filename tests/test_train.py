@@ -151,21 +151,6 @@ def test_training_is_reproducible():
     assert torch.equal(a.learner.q_table.table, b.learner.q_table.table)
 
 
-def test_shared_holding_state_changes_nothing_when_holders_are_frozen():
-    """Under waiting=frozen nobody ever updates the holders' entry, shared or separate."""
-    runs = []
-    for holding in ("separate", "shared"):
-        cfg = config(
-            "robots=3",
-            "num_envs=8",
-            "total_steps=400",
-            "log_interval=100",
-            f"env.holding_state={holding}",
-        )
-        runs.append(Trainer(cfg).train()["history"]["captures_per_1000_steps"])
-    assert runs[0] == runs[1]
-
-
 def test_absolute_observation_trains():
     cfg = config(
         "robots=2", "num_envs=8", "total_steps=200", "log_interval=100", "env.observation=absolute"

@@ -10,4 +10,3 @@ step_reward: -1.0
 bump_reward: -90.0
 grab_reward: 180.0
 target_moves: true
-holding_state: separate

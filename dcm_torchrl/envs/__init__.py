@@ -1,14 +1,23 @@
 """Batched TorchRL environments for the paper's forage tasks."""
 
 from dcm_torchrl.envs.base import MultiRobotGridEnv, Transition
+from dcm_torchrl.envs.box_pushing import BoxPushingEnv
 from dcm_torchrl.envs.moving_target import MovingTargetEnv
 
 #: Registry: config name -> environment class.
 ENVS: dict[str, type[MultiRobotGridEnv]] = {
     "moving_target": MovingTargetEnv,
+    "box_pushing": BoxPushingEnv,
 }
 
-__all__ = ["ENVS", "MovingTargetEnv", "MultiRobotGridEnv", "Transition", "make_env"]
+__all__ = [
+    "ENVS",
+    "BoxPushingEnv",
+    "MovingTargetEnv",
+    "MultiRobotGridEnv",
+    "Transition",
+    "make_env",
+]
 
 
 def make_env(env_cfg, *, n_robots: int, num_envs: int, device="cpu", seed: int | None = None):

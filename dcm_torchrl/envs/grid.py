@@ -70,3 +70,30 @@ def cell_position(index: torch.Tensor, width: int) -> torch.Tensor:
 def same_cell(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """True where two broadcastable ``[..., 2]`` position tensors name the same cell."""
     return (a == b).all(-1)
+
+
+def bfs_distances(walls: torch.Tensor, height: int, width: int, source: int) -> torch.Tensor:
+    """Shortest number of moves from cell ``source`` to every cell, ``[height * width]`` int64.
+
+    Walls and unreachable cells get -1. Moves are the four of :data:`ACTION_NAMES`; the graph is
+    undirected, so this is also the distance *to* ``source``. Runs once per map, not per step.
+    """
+    from collections import deque
+
+    blocked = walls.tolist()
+    dist = [-1] * (height * width)
+    if blocked[source]:
+        return torch.tensor(dist)
+    dist[source] = 0
+    queue = deque([source])
+    while queue:
+        cell = queue.popleft()
+        row, col = divmod(cell, width)
+        for d_row, d_col in _DELTAS[:N_MOVES]:
+            r, c = row + d_row, col + d_col
+            if 0 <= r < height and 0 <= c < width:
+                nxt = r * width + c
+                if not blocked[nxt] and dist[nxt] < 0:
+                    dist[nxt] = dist[cell] + 1
+                    queue.append(nxt)
+    return torch.tensor(dist, dtype=torch.int64)

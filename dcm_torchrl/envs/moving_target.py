@@ -9,7 +9,6 @@ from dcm_torchrl.envs import grid
 from dcm_torchrl.envs.base import MultiRobotGridEnv, State
 
 OBSERVATIONS = ("relative", "absolute")
-HOLDING_STATES = ("separate", "shared")
 
 
 class MovingTargetEnv(MultiRobotGridEnv):
@@ -37,9 +36,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
 
     The holding state is an index no searching robot ever has. This matters for DCM-MultiQ: if a
     holder shared an index with a searching robot (e.g. offset (0, 0)), the holders' values in the
-    ``1/n`` mix would come from a trained entry, and DCM barely learns (see ``docs/results.md``).
-    ``holding_state="shared"`` reproduces that pitfall: holders then observe what a robot on the
-    target's cell would (offset (0, 0), or their own cell and the target's).
+    ``1/n`` mix could come from an entry trained by searching robots (see ``docs/results.md``).
 
     Keys: those of :class:`~dcm_torchrl.envs.base.MultiRobotGridEnv`, with ``waiting`` meaning
     "holds the target", plus ``"target_position"`` ``[B, 2]`` int64.
@@ -67,7 +64,6 @@ class MovingTargetEnv(MultiRobotGridEnv):
         bump_reward: float = -90.0,
         grab_reward: float = 180.0,
         target_moves: bool = True,
-        holding_state: str = "separate",
         device: torch.device | str = "cpu",
         seed: int | None = None,
     ):
@@ -75,11 +71,6 @@ class MovingTargetEnv(MultiRobotGridEnv):
             raise ValueError(f"grid_size must be >= 2, got {grid_size}")
         if observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-        if holding_state not in HOLDING_STATES:
-            raise ValueError(
-                f"holding_state must be one of {HOLDING_STATES}, got {holding_state!r}"
-            )
-        self.shared_holding_state = holding_state == "shared"
         self.grid_size = grid_size
         self.observation_mode = observation
         self.step_reward = float(step_reward)
@@ -155,7 +146,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
         terminated = holding.all(-1)  # [B] capture
         return {"position": position, "target": target, "waiting": holding}, reward, terminated
 
-    def chaser_values(self) -> torch.Tensor:
+    def reference_values(self) -> torch.Tensor:
         """A hand-coded chaser as a fixed Q table ``[S, A]``: 1 for good moves, 0 otherwise.
 
         A good move closes the gap along the axis where the target is farther away (both axes
@@ -190,6 +181,4 @@ class MovingTargetEnv(MultiRobotGridEnv):
         else:
             own = grid.cell_index(position, G)  # [B, n]
             index = own * (G * G) + grid.cell_index(target, G).unsqueeze(-1)
-        if self.shared_holding_state:
-            return index  # holders look like a searching robot standing on the target
         return index.masked_fill(holding, self.holding_state)  # [B, n]

@@ -1,0 +1,261 @@
+"""Searching for a box and pushing it to the exit together (the paper's case study 1, IV.A)."""
+
+from __future__ import annotations
+
+import torch
+from torchrl.data import Bounded
+
+from dcm_torchrl.envs import grid
+from dcm_torchrl.envs.base import MultiRobotGridEnv, State
+from dcm_torchrl.envs.layout import box_candidates, parse_layout
+
+#: The default map: 10 x 10, 14 interior walls, everything reachable.
+DEFAULT_LAYOUT = """
+S.........
+..#...#...
+..#...#...
+..........
+.###..###.
+..........
+...#..#...
+...#..#...
+..........
+.........E
+"""
+
+
+class BoxPushingEnv(MultiRobotGridEnv):
+    """``n`` robots search a walled grid for a static box, then push it to the exit together.
+
+    **Search phase.** All robots start on ``S``. A robot moving into a wall or off the grid stays
+    and gets ``bump_reward`` (-90); a robot entering the box's cell gets ``find_reward`` (+180, on
+    top of the move's -1) and **waits** there (its actions are ignored, reward 0) until every robot
+    has found the box; any other move gives ``step_reward`` (-1). Robots learn where things are only
+    by bumping into them: a searching robot's state is its own cell.
+
+    **Push phase** (every robot at the box). Each robot's state is the box's cell, in a separate
+    part of its table. Each robot chooses a direction:
+
+    - not all agree: the box stays, ``disagree_reward`` (-90) to each;
+    - all agree but the box's next cell is a wall or off the grid: the box stays,
+      ``blocked_reward`` (-90) to each;
+    - all agree and the box moves: ``step_reward`` (-1) to each, or ``exit_reward`` (+180) to each
+      when the box reaches ``E``, which terminates the episode: one **task finished**.
+
+    The robots move with the box. Truncation after ``max_steps``.
+
+    **The box** sits on a free cell (not ``S`` or ``E``, reachable from ``S``, connected to ``E``)
+    drawn once from the env's generator (after ``set_seed``, at the next full reset) and kept
+    across episodes, the same in every environment of the batch so that one set of tables can
+    learn one map; ``redraw_box=True`` draws a new cell for every episode of every environment.
+
+    **States** (``S = 2 H W + 1``): a searching robot's own cell ``c`` in ``[0, H W)``; during the
+    push, ``H W + box cell``; a waiting robot, the single waiting state ``2 H W``.
+
+    Keys: those of :class:`~dcm_torchrl.envs.base.MultiRobotGridEnv` plus ``"box_position"``
+    ``[B, 2]`` int64.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = BoxPushingEnv(n_robots=2, num_envs=4, seed=0)
+        >>> check_env_specs(env)
+        >>> print(env.render())  # doctest: +SKIP
+    """
+
+    success_name = "tasks"
+
+    def __init__(
+        self,
+        *,
+        n_robots: int = 2,
+        num_envs: int = 1,
+        layout: str = DEFAULT_LAYOUT,
+        max_steps: int = 500,
+        step_reward: float = -1.0,
+        bump_reward: float = -90.0,
+        find_reward: float = 180.0,
+        disagree_reward: float = -90.0,
+        blocked_reward: float = -90.0,
+        exit_reward: float = 180.0,
+        redraw_box: bool = False,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+    ):
+        self.map = parse_layout(layout)
+        H, W = self.map.height, self.map.width
+        self.n_cells = H * W
+        self.waiting_state = 2 * self.n_cells
+        self.step_reward, self.bump_reward, self.find_reward = (
+            float(step_reward),
+            float(bump_reward),
+            float(find_reward),
+        )
+        self.disagree_reward, self.blocked_reward = float(disagree_reward), float(blocked_reward)
+        self.exit_reward = float(exit_reward)
+        self.redraw_box = bool(redraw_box)
+        self._draw_home = True
+        super().__init__(
+            n_robots=n_robots,
+            num_envs=num_envs,
+            height=H,
+            width=W,
+            n_states=2 * self.n_cells + 1,
+            max_steps=max_steps,
+            device=device,
+            seed=seed,
+        )
+        self.walls = self.map.walls.to(self.device)  # [H * W]
+        self.candidates = box_candidates(self.map).to(self.device)  # [K] cells the box may use
+        self.exit_position = grid.cell_position(
+            torch.tensor(self.map.exit, device=self.device), W
+        )  # [2]
+        self.start_position = grid.cell_position(
+            torch.tensor(self.map.start, device=self.device), W
+        )  # [2]
+
+    # ------------------------------------------------------------------ hooks
+    def _extra_specs(self) -> dict:
+        B = self.batch_size
+        high = torch.tensor([self.height - 1, self.width - 1], device=self.device).expand(*B, 2)
+        return {
+            "box_position": Bounded(
+                torch.zeros_like(high), high, shape=(*B, 2), dtype=torch.int64, device=self.device
+            )
+        }
+
+    def _extra_observations(self, state: State) -> dict[str, torch.Tensor]:
+        return {"box_position": state["box"]}
+
+    def _set_seed(self, seed: int | None) -> None:
+        super()._set_seed(seed)
+        self._draw_home = True  # a new seed draws a new box cell at the next full reset
+
+    def _draw_box_cells(self, count: int) -> torch.Tensor:
+        pick = torch.randint(
+            0, self.candidates.numel(), (count,), generator=self.rng, device=self.device
+        )
+        return self.candidates[pick]  # [count] flat cells
+
+    def _spawn(self) -> State:
+        B, n, dev = self.num_envs, self.n_robots, self.device
+        if self.redraw_box:
+            home = self._draw_box_cells(B)  # [B]
+        elif self._draw_home or self._state is None:
+            home = self._draw_box_cells(1).expand(B).clone()  # one box for the whole batch
+            self._draw_home = False
+        else:
+            home = self._state["box_home"]
+        return {
+            "position": self.start_position.expand(B, n, 2).clone(),  # [B, n, 2] everyone on S
+            "box": grid.cell_position(home, self.width),  # [B, 2]
+            "box_home": home,  # [B] flat cell, kept across episodes
+            "waiting": torch.zeros(B, n, dtype=torch.bool, device=dev),  # [B, n]
+            "found": torch.zeros(B, n, dtype=torch.bool, device=dev),  # [B, n] reached the box
+        }
+
+    def _advance(self, state: State, action: torch.Tensor):
+        H, W = self.height, self.width
+        position, box, found = state["position"], state["box"], state["found"]
+        pushing = found.all(-1)  # [B] push phase at the start of this step
+
+        # Search phase: robots that have not found the box move on their own.
+        searching = ~found  # [B, n] (all False in pushing envs)
+        moved, bumped = grid.move(position, action, self.move_table, H, W, self.walls)
+        position = torch.where(searching.unsqueeze(-1), moved, position)
+        search_reward = torch.where(bumped, self.bump_reward, self.step_reward)
+        now_found = searching & grid.same_cell(position, box.unsqueeze(1))  # [B, n]
+        search_reward = (search_reward + self.find_reward * now_found).masked_fill(~searching, 0.0)
+        found = found | now_found
+
+        # Push phase: the box moves only if every robot chose the same direction.
+        agree = (action == action[:, :1]).all(-1)  # [B]
+        box_next, box_blocked = grid.move(box, action[:, 0], self.move_table, H, W, self.walls)
+        box_moves = pushing & agree & ~box_blocked  # [B]
+        at_exit = grid.same_cell(box_next, self.exit_position)  # [B]
+        push_reward = torch.where(
+            ~agree,
+            self.disagree_reward,
+            torch.where(
+                box_blocked,
+                self.blocked_reward,
+                torch.where(at_exit, self.exit_reward, self.step_reward),
+            ),
+        )  # [B]
+        box = torch.where(box_moves.unsqueeze(-1), box_next, box)
+        position = torch.where(pushing.view(-1, 1, 1), box.unsqueeze(1), position)
+
+        reward = torch.where(
+            pushing.unsqueeze(-1), push_reward.unsqueeze(-1), search_reward
+        )  # [B, n]
+        terminated = box_moves & at_exit
+        waiting = found & ~found.all(-1, keepdim=True)  # found the box, others still searching
+        next_state = {
+            "position": position,
+            "box": box,
+            "box_home": state["box_home"],
+            "waiting": waiting,
+            "found": found,
+        }
+        return next_state, reward, terminated
+
+    def _observe(self, state: State) -> torch.Tensor:
+        own = grid.cell_index(state["position"], self.width)  # [B, n] search states
+        push = (self.n_cells + grid.cell_index(state["box"], self.width)).unsqueeze(-1)  # [B, 1]
+        index = torch.where(state["found"].all(-1, keepdim=True), push, own)
+        return index.masked_fill(state["waiting"], self.waiting_state)  # [B, n]
+
+    # ------------------------------------------------------------------ phases and references
+    def phase_of(self, observation: torch.Tensor) -> torch.Tensor:
+        """0 for search states, 1 for push states, -1 for the waiting state; ``[*B]`` int64."""
+        phase = (observation >= self.n_cells).long()
+        return phase.masked_fill(observation == self.waiting_state, -1)
+
+    def box_home(self) -> int:
+        """The box's cell (flat index) of environment 0."""
+        if self._state is None:
+            raise RuntimeError("call reset() first: the box is drawn at the first reset")
+        return int(self._state["box_home"][0])
+
+    def shortest_steps(self) -> int:
+        """BFS optimum for environment 0: walk from S to the box, then push the box to E."""
+        home = self.box_home()
+        walk = grid.bfs_distances(self.map.walls, self.height, self.width, self.map.start)[home]
+        push = grid.bfs_distances(self.map.walls, self.height, self.width, self.map.exit)[home]
+        return int(walk + push)
+
+    def reference_values(self) -> torch.Tensor:
+        """The BFS policy as a fixed Q table ``[S, A]`` (for the box of environment 0).
+
+        Exactly one action per state scores 1: the first move that shortens the robot's walk to
+        the box (search states) or the box's way to the exit (push states). A single best action
+        means every robot pushes the same way.
+        """
+        home = self.box_home()
+        cells = grid.cell_position(torch.arange(self.n_cells), self.width)  # [C, 2]
+        values = torch.zeros(self.n_states, self.n_actions)
+        for part, goal in ((0, home), (1, self.map.exit)):
+            dist = grid.bfs_distances(self.map.walls, self.height, self.width, goal)  # [C]
+            nxt, blocked = grid.move(
+                cells.unsqueeze(1).expand(-1, self.n_actions, 2),
+                torch.arange(self.n_actions).expand(self.n_cells, -1),
+                self.move_table.cpu(),
+                self.height,
+                self.width,
+                self.map.walls,
+            )
+            better = (
+                (~blocked)
+                & (dist[grid.cell_index(nxt, self.width)] < dist.unsqueeze(-1))
+                & (dist >= 0).unsqueeze(-1)
+            )
+            first = better & (better.long().cumsum(-1) == 1)  # [C, A] one best move
+            values[part * self.n_cells : (part + 1) * self.n_cells] = first.float()
+        return values.to(self.device)
+
+    def render(self, env_index: int = 0) -> str:
+        """Text picture of one environment: robots as digits, ``B`` the box."""
+        state = self._state
+        marks = {int(grid.cell_index(state["box"][env_index], self.width)): "B"}
+        for i, p in enumerate(state["position"][env_index]):
+            marks.setdefault(int(grid.cell_index(p, self.width)), str(i % 10))
+        return self.map.render(marks)
