@@ -15,11 +15,24 @@ from dataclasses import dataclass
 
 import torch
 
-from dcm_torchrl.config import DCMConfig, IQLConfig, ReferenceConfig, TabularQConfig
+from dcm_torchrl.config import (
+    DCMConfig,
+    HystereticConfig,
+    IQLConfig,
+    ReferenceConfig,
+    TabularQConfig,
+    VDNConfig,
+)
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.envs.base import Transition
 from dcm_torchrl.modules import BoltzmannPolicy, QTable
-from dcm_torchrl.objectives import MultiQLoss, TabularQUpdate, make_correlation
+from dcm_torchrl.objectives import (
+    MultiQLoss,
+    MultiRobotTDLoss,
+    TabularQUpdate,
+    VDNLoss,
+    make_correlation,
+)
 
 
 class NoUpdate:
@@ -35,16 +48,26 @@ class NoUpdate:
 @dataclass
 class Learner:
     q_table: QTable
-    loss: MultiQLoss | None
+    loss: MultiRobotTDLoss | None
     update: TabularQUpdate | NoUpdate
     policy: BoltzmannPolicy
 
 
-def _tabular_learner(cfg: TabularQConfig, correlation, env: MultiRobotGridEnv, seed) -> Learner:
+def _tabular_learner(
+    cfg: TabularQConfig,
+    env: MultiRobotGridEnv,
+    seed: int,
+    *,
+    loss_class=MultiQLoss,
+    loss_args=(),
+    alpha: float | None = None,
+    beta: float | None = None,
+) -> Learner:
+    """The shared mechanism: a table, a TD formula (``loss_class``), the exact step, Boltzmann."""
     q_table = QTable(env.n_robots, env.n_states, env.n_actions, init=cfg.init_q).to(env.device)
-    loss = MultiQLoss(
+    loss = loss_class(
         q_table,
-        correlation.to(env.device),
+        *loss_args,
         gamma=cfg.gamma,
         waiting=cfg.waiting,
         waiting_reward=cfg.waiting_reward,
@@ -52,18 +75,31 @@ def _tabular_learner(cfg: TabularQConfig, correlation, env: MultiRobotGridEnv, s
     return Learner(
         q_table=q_table,
         loss=loss,
-        update=TabularQUpdate(loss, alpha=cfg.alpha),
+        update=TabularQUpdate(loss, alpha=cfg.alpha if alpha is None else alpha, beta=beta),
         policy=BoltzmannPolicy(cfg.temperature, seed=seed, device=env.device),
     )
 
 
 def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
-    correlation = make_correlation(cfg.correlation, env.n_robots, self_weight=cfg.self_weight)
-    return _tabular_learner(cfg, correlation, env, seed)
+    f = make_correlation(
+        cfg.correlation, env.n_robots, self_weight=cfg.self_weight, radius=cfg.radius
+    )
+    return _tabular_learner(cfg, env, seed, loss_args=(f.to(env.device),), beta=cfg.beta)
 
 
 def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
-    return _tabular_learner(cfg, make_correlation("identity", env.n_robots), env, seed)
+    f = make_correlation("identity", env.n_robots)
+    return _tabular_learner(cfg, env, seed, loss_args=(f.to(env.device),))
+
+
+def build_hysteretic(cfg: HystereticConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+    f = make_correlation("identity", env.n_robots)
+    return _tabular_learner(cfg, env, seed, loss_args=(f.to(env.device),), beta=cfg.beta)
+
+
+def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+    alpha = cfg.alpha / env.n_robots if cfg.step == "joint" else cfg.alpha
+    return _tabular_learner(cfg, env, seed, loss_class=VDNLoss, alpha=alpha)
 
 
 def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
@@ -79,7 +115,13 @@ def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed: int) -> 
     )
 
 
-ALGORITHMS = {"dcm": build_dcm, "iql": build_iql, "reference": build_reference}
+ALGORITHMS = {
+    "dcm": build_dcm,
+    "iql": build_iql,
+    "hysteretic": build_hysteretic,
+    "vdn": build_vdn,
+    "reference": build_reference,
+}
 
 
 def build_learner(cfg, env: MultiRobotGridEnv, seed: int) -> Learner:

@@ -25,6 +25,12 @@ def _check(ok: bool, message: str) -> None:
         raise ValueError(message)
 
 
+def _check_beta(beta) -> None:
+    _check(
+        beta is None or 0.0 < beta <= 1.0, f"algo.beta={beta} is not allowed; it must be in (0, 1]"
+    )
+
+
 def _check_choice(name: str, value: str, allowed) -> None:
     _check(value in allowed, f"{name}={value!r} is not allowed; choose one of {sorted(allowed)}")
 
@@ -110,11 +116,15 @@ class DCMConfig(TabularQConfig):
     """DCM-MultiQ: y_i = R_i + gamma * sum_j f(i,j) V_j(s'_j) (paper eq. 2)."""
 
     name: str = "dcm"
-    correlation: str = "uniform"  # f: uniform (paper, 1/n) | identity | self
+    correlation: str = "uniform"  # f: uniform (paper, 1/n) | identity | self | neighbors
     self_weight: float = 0.5  # own weight w for correlation=self
+    radius: float = 2.0  # correlation=neighbors: average over robots within this distance
+    beta: float | None = None  # hysteresis: rate for negative TD errors (None: alpha)
 
     def __post_init__(self):
         super().__post_init__()
+        _check_beta(self.beta)
+        _check(self.radius >= 0, f"algo.radius={self.radius} is not allowed; it must be >= 0")
         _check_choice("algo.correlation", self.correlation, CORRELATIONS)
         _check(
             0.0 <= self.self_weight <= 1.0,
@@ -127,6 +137,32 @@ class IQLConfig(TabularQConfig):
     """Independent Q-learning: each robot on its own reward and its own next value (f = I)."""
 
     name: str = "iql"
+
+
+@dataclass
+class HystereticConfig(TabularQConfig):
+    """Hysteretic independent learners (Matignon et al. 2007): slow to unlearn after bad luck."""
+
+    name: str = "hysteretic"
+    beta: float = 0.1  # rate for negative TD errors (alpha for positive ones)
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_beta(self.beta)
+
+
+@dataclass
+class VDNConfig(TabularQConfig):
+    """Value decomposition: Q_tot = sum_i Q_i, one team TD error shared by every robot."""
+
+    name: str = "vdn"
+    # joint: each entry moves alpha/n * delta, so Q_tot moves alpha * delta (stable);
+    # per_robot: each entry moves alpha * delta, Q_tot n * alpha * delta (the gradient's step).
+    step: str = "joint"
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check_choice("algo.step", self.step, ("joint", "per_robot"))
 
 
 @dataclass
@@ -170,7 +206,13 @@ ENV_CONFIGS: dict[str, type] = {
     "moving_target": MovingTargetConfig,
     "box_pushing": BoxPushingConfig,
 }
-ALGO_CONFIGS: dict[str, type] = {"dcm": DCMConfig, "iql": IQLConfig, "reference": ReferenceConfig}
+ALGO_CONFIGS: dict[str, type] = {
+    "dcm": DCMConfig,
+    "iql": IQLConfig,
+    "hysteretic": HystereticConfig,
+    "vdn": VDNConfig,
+    "reference": ReferenceConfig,
+}
 
 
 def register_configs() -> None:

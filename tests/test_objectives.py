@@ -8,7 +8,13 @@ from tensordict import TensorDict
 
 from dcm_torchrl.envs import Transition
 from dcm_torchrl.modules import QTable
-from dcm_torchrl.objectives import MultiQLoss, StaticCorrelation, TabularQUpdate, make_correlation
+from dcm_torchrl.objectives import (
+    MultiQLoss,
+    StaticCorrelation,
+    TabularQUpdate,
+    VDNLoss,
+    make_correlation,
+)
 from dcm_torchrl.objectives.correlation import check_row_stochastic, self_weighted, uniform
 
 
@@ -218,3 +224,60 @@ def test_bad_hyper_parameters_are_rejected():
     loss = MultiQLoss(table, make_correlation("uniform", 2), gamma=0.9)
     with pytest.raises(ValueError, match="alpha"):
         TabularQUpdate(loss, alpha=0.0)
+
+
+def test_vdn_by_hand():
+    q = torch.tensor([[[1.0, 0.0], [2.0, 0.0]], [[3.0, 0.0], [0.0, 4.0]]])
+    table = QTable(2, 2, 2)
+    table.table.data.copy_(q)
+    update = TabularQUpdate(VDNLoss(table, gamma=0.5), alpha=0.5)
+    update.step(transition([[0, 0]], [[0, 0]], [[1.0, 2.0]], [[1, 1]]))
+    # delta = (1 + 2) + 0.5 * (V_0(1)=2 + V_1(1)=4) - (Q_0=1 + Q_1=3) = 2, every entry moves 0.5 * 2
+    assert table.table[:, 0, 0].tolist() == [2.0, 4.0]
+    assert (table.table.data != q).sum() == 2
+
+
+def test_vdn_excluded_drops_waiting_robots_from_the_sums():
+    table = QTable(2, 3, 1)
+    table.table.data.copy_(torch.tensor([[[1.0], [2.0], [0.0]], [[0.0], [0.0], [5.0]]]))
+    update = TabularQUpdate(VDNLoss(table, gamma=0.5, waiting="excluded"), alpha=1.0)
+    update.step(transition([[0, 2]], [[0, 0]], [[1.0, 0.0]], [[1, 2]], waiting=[[False, True]]))
+    # delta = 1 + 0.5 * 2 - 1 = 1 (robot 1's values 5 are left out); robot 1 is not updated
+    assert table.table[:, :, 0].tolist() == [[2.0, 2.0, 0.0], [0.0, 0.0, 5.0]]
+
+
+def test_hysteresis_uses_beta_for_negative_mean_errors():
+    table, loss, _ = make([[[0.0, 10.0]]], gamma=0.0, alpha=0.5)
+    update = TabularQUpdate(loss, alpha=0.5, beta=0.1)
+    update.step(transition([[0], [0]], [[0], [1]], [[10.0], [0.0]], [[0], [0]]))
+    assert table.table[0, 0].tolist() == pytest.approx([5.0, 9.0])  # +0.5 * 10 ; -0.1 * 10
+    # Duplicates: targets 10 and -30 on the same entry, mean error -10 -> the beta rate
+    update.step(transition([[0], [0]], [[0], [0]], [[10.0 + 5.0], [-30.0 + 5.0]], [[0], [0]]))
+    assert table.table[0, 0, 0].item() == pytest.approx(5.0 + 0.1 * (-10.0))
+
+
+def test_neighbors_matrix_on_a_small_layout():
+    from dcm_torchrl.objectives.correlation import NeighborCorrelation, neighbors
+
+    position = torch.tensor([[[0, 0], [0, 1], [5, 5]]])  # [B=1, n=3, 2]
+    f = neighbors(position, radius=1.5)
+    assert f[0].tolist() == [[0.5, 0.5, 0.0], [0.5, 0.5, 0.0], [0.0, 0.0, 1.0]]
+    f = NeighborCorrelation(3, radius=10.0)(position)
+    assert torch.allclose(f, torch.full((1, 3, 3), 1 / 3))
+    assert torch.equal(neighbors(position, 0.0)[0], torch.eye(3))
+    check_row_stochastic(neighbors(torch.randint(0, 10, (50, 6, 2)), 3.0))
+
+
+def test_dcm_with_neighbors_uses_the_next_positions():
+    q = [[[0.0], [4.0]], [[0.0], [8.0]]]
+    table = QTable(2, 2, 1)
+    table.table.data.copy_(torch.tensor(q))
+    loss = MultiQLoss(table, make_correlation("neighbors", 2, radius=1.0), gamma=0.5)
+    t = transition([[0, 0]], [[0, 0]], [[0.0, 0.0]], [[1, 1]])
+    far = t._replace(next_position=torch.tensor([[[0, 0], [9, 9]]]))
+    near = t._replace(next_position=torch.tensor([[[0, 0], [0, 1]]]))
+    TabularQUpdate(loss, alpha=1.0).step(far)
+    assert table.table[:, 0, 0].tolist() == [2.0, 4.0]  # each on its own: 0.5 * V_i
+    table.table.data.copy_(torch.tensor(q))
+    TabularQUpdate(loss, alpha=1.0).step(near)
+    assert table.table[:, 0, 0].tolist() == [3.0, 3.0]  # 0.5 * (4 + 8) / 2

@@ -158,3 +158,34 @@ def test_absolute_observation_trains():
     trainer = Trainer(cfg)
     trainer.train()
     assert trainer.learner.q_table.table.shape == (2, 10_001, 4)
+
+
+def test_every_algorithm_on_every_env_through_train_py(tmp_path):
+    from dcm_torchrl.config import ALGO_CONFIGS, ENV_CONFIGS
+
+    algos, envs = ",".join(sorted(ALGO_CONFIGS)), ",".join(sorted(ENV_CONFIGS))
+    sweep = tmp_path / "sweep"
+    subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            "-m",
+            f"algo={algos}",
+            f"env={envs}",
+            "robots=2",
+            "num_envs=2",
+            "total_steps=30",
+            "log_interval=10",
+            "progress=false",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        cwd=ROOT,
+        check=True,
+        timeout=600,
+        capture_output=True,
+    )
+    summaries = [json.loads(p.read_text()) for p in sweep.rglob("summary.json")]
+    assert {(s["algo"], s["env"]) for s in summaries} == {
+        (a, e) for a in ALGO_CONFIGS for e in ENV_CONFIGS
+    }
+    assert all(s["completed"] and s["history"]["step"] == [10, 20, 30] for s in summaries)

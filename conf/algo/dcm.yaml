@@ -7,5 +7,8 @@ alpha: 0.9
 gamma: 0.9
 temperature: 1.0
 correlation: uniform
+self_weight: 0.5
+radius: 2.0
+beta: null
 waiting: frozen
 waiting_reward: -1.0

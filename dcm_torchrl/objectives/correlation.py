@@ -66,11 +66,43 @@ class StaticCorrelation(nn.Module):
         return self.matrix  # [n, n]
 
 
+def neighbors(position: torch.Tensor, radius: float) -> torch.Tensor:
+    """Row-normalised "within ``radius``" matrix ``[*B, n, n]`` from positions ``[*B, n, 2]``.
+
+    ``f(i, j) = 1 / |N_i|`` for every robot ``j`` whose Euclidean distance to robot ``i`` is at
+    most ``radius`` (``N_i`` always contains ``i`` itself), else 0.
+    """
+    diff = (position.unsqueeze(-2) - position.unsqueeze(-3)).float()  # [*B, n, n, 2]
+    within = (diff.pow(2).sum(-1) <= radius * radius).float()  # [*B, n, n], diagonal 1
+    return within / within.sum(-1, keepdim=True)
+
+
+class NeighborCorrelation(nn.Module):
+    """A *dynamic* matrix: robot i averages the values of the robots within ``radius`` of it.
+
+    Recomputed every step from the robots' positions after the step (``[B, n, 2]``), so that
+    robots that are close, and therefore likely to interact, share their values.
+    """
+
+    def __init__(self, n_agents: int, radius: float):
+        super().__init__()
+        if radius < 0:
+            raise ValueError(f"radius must be >= 0, got {radius}")
+        self.n_agents = n_agents
+        self.radius = float(radius)
+
+    def forward(self, position: torch.Tensor | None = None) -> torch.Tensor:
+        if position is None:
+            raise ValueError("the neighbors correlation needs the robots' positions")
+        return neighbors(position, self.radius)  # [B, n, n]
+
+
 #: Registry: config name -> builder ``(n_agents, **options) -> Correlation``.
 CORRELATIONS = {
     "uniform": lambda n, **_: StaticCorrelation(uniform(n)),
     "identity": lambda n, **_: StaticCorrelation(identity(n)),
     "self": lambda n, self_weight=0.5, **_: StaticCorrelation(self_weighted(n, self_weight)),
+    "neighbors": lambda n, radius=2.0, **_: NeighborCorrelation(n, radius),
 }
 
 

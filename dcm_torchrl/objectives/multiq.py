@@ -1,4 +1,4 @@
-"""The DCM-MultiQ objective (paper eq. 2-3) as a TorchRL ``LossModule``.
+"""Per-robot TD objectives as TorchRL ``LossModule``s: DCM-MultiQ (paper eq. 2-3) and VDN.
 
 For a joint transition of ``n`` robots, robot i's target is
 
@@ -35,35 +35,19 @@ from torchrl.objectives import LossModule
 WAITING_MODES = ("frozen", "excluded", "learn")
 
 
-class MultiQLoss(LossModule):
-    """DCM-MultiQ (and, with ``f = I``, independent Q-learning) over per-robot Q values.
+class MultiRobotTDLoss(LossModule):
+    """What every per-robot TD loss shares: keys, waiting robots, the loss reduction.
+
+    Subclasses implement :meth:`td_error`, the formula that tells the algorithms apart; the
+    tabular step (:class:`~dcm_torchrl.objectives.TabularQUpdate`) and :meth:`forward` use it
+    unchanged.
 
     Args:
         q_network: maps local states ``[*B, n]`` to action values ``[*B, n, A]``
             (a :class:`~dcm_torchrl.modules.QTable`, or a network with the same signature).
-        correlation: module returning ``f`` as ``[n, n]`` or ``[B, n, n]`` from positions
-            (see :mod:`dcm_torchrl.objectives.correlation`).
         gamma: discount factor in ``[0, 1)``.
         waiting: how waiting robots take part, one of ``"frozen"``, ``"excluded"``, ``"learn"``.
         waiting_reward: the reward of a waiting robot under ``waiting="learn"``.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from dcm_torchrl.modules import QTable
-        >>> from dcm_torchrl.objectives.correlation import StaticCorrelation, uniform
-        >>> loss = MultiQLoss(QTable(2, 5, 4), StaticCorrelation(uniform(2)), gamma=0.9)
-        >>> td = TensorDict({
-        ...     ("agents", "observation"): torch.tensor([[0, 1]]),
-        ...     ("agents", "action"): torch.tensor([[2, 3]]),
-        ...     ("agents", "waiting"): torch.zeros(1, 2, dtype=torch.bool),
-        ...     ("next", "agents", "observation"): torch.tensor([[1, 2]]),
-        ...     ("next", "agents", "reward"): torch.tensor([[[-1.0], [179.0]]]),
-        ...     ("next", "agents", "waiting"): torch.tensor([[False, True]]),
-        ...     ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
-        ... }, batch_size=[1])
-        >>> loss(td)["loss_value"]
-        tensor(8010.5000, grad_fn=<DivBackward0>)
     """
 
     @dataclass
@@ -93,7 +77,6 @@ class MultiQLoss(LossModule):
     def __init__(
         self,
         q_network: nn.Module,
-        correlation: nn.Module,
         *,
         gamma: float,
         waiting: str = "frozen",
@@ -105,7 +88,6 @@ class MultiQLoss(LossModule):
         if waiting not in WAITING_MODES:
             raise ValueError(f"waiting must be one of {WAITING_MODES}, got {waiting!r}")
         self.q_network = q_network
-        self.correlation = correlation
         self.gamma = float(gamma)
         self.waiting = waiting
         self.waiting_reward = float(waiting_reward)
@@ -118,6 +100,17 @@ class MultiQLoss(LossModule):
         pass
 
     # ------------------------------------------------------------------ the formula
+    def _waiting_rules(self, reward: torch.Tensor, waiting: torch.Tensor):
+        """``(reward, acting, update)`` after applying the waiting mode, all ``[B, n]``."""
+        acting = ~waiting
+        if self.waiting == "learn":
+            return (
+                torch.where(waiting, self.waiting_reward, reward),
+                acting,
+                torch.ones_like(acting),
+            )
+        return reward, acting, acting
+
     def td_error(
         self,
         q_taken: torch.Tensor,
@@ -140,21 +133,7 @@ class MultiQLoss(LossModule):
         Returns:
             ``(delta [B, n], update_mask [B, n] bool)``.
         """
-        acting = ~waiting  # [B, n]
-        if self.waiting == "learn":
-            reward = torch.where(waiting, self.waiting_reward, reward)
-            update = torch.ones_like(acting)
-        else:
-            update = acting
-        next_value = next_q.detach().max(-1).values  # V_j(s'_j), [B, n]
-        f = self.correlation(next_position)  # [n, n] or [B, n, n]
-        if self.waiting == "excluded":
-            f = f * acting.unsqueeze(-2)  # drop columns of waiting robots, [B, n, n]
-            f = f / f.sum(-1, keepdim=True).clamp_min(torch.finfo(f.dtype).tiny)
-        mixed = (f * next_value.unsqueeze(-2)).sum(-1)  # sum_j f(i,j) V_j, [B, n]
-        not_done = (~terminated).unsqueeze(-1).to(reward.dtype)  # [B, 1]
-        target = reward + self.gamma * not_done * mixed  # y_i, [B, n]
-        return target - q_taken, update
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ LossModule contract
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -176,3 +155,78 @@ class MultiQLoss(LossModule):
         mask = update.to(delta.dtype)
         loss = 0.5 * (delta.pow(2) * mask).sum() / mask.sum().clamp_min(1.0)
         return TensorDict({"loss_value": loss, "td_error": delta.detach()}, batch_size=[])
+
+
+class MultiQLoss(MultiRobotTDLoss):
+    """DCM-MultiQ (and, with ``f = I``, independent Q-learning) over per-robot Q values.
+
+    ``y_i = R_i + gamma * (1 - terminated) * sum_j f(i, j) V_j(s'_j)``, ``delta_i = y_i - Q_i``.
+
+    Args:
+        q_network: maps local states ``[*B, n]`` to action values ``[*B, n, A]``.
+        correlation: module returning ``f`` as ``[n, n]`` or ``[B, n, n]`` from positions
+            (see :mod:`dcm_torchrl.objectives.correlation`).
+        gamma, waiting, waiting_reward: see :class:`MultiRobotTDLoss`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from dcm_torchrl.modules import QTable
+        >>> from dcm_torchrl.objectives.correlation import StaticCorrelation, uniform
+        >>> loss = MultiQLoss(QTable(2, 5, 4), StaticCorrelation(uniform(2)), gamma=0.9)
+        >>> td = TensorDict({
+        ...     ("agents", "observation"): torch.tensor([[0, 1]]),
+        ...     ("agents", "action"): torch.tensor([[2, 3]]),
+        ...     ("agents", "waiting"): torch.zeros(1, 2, dtype=torch.bool),
+        ...     ("next", "agents", "observation"): torch.tensor([[1, 2]]),
+        ...     ("next", "agents", "reward"): torch.tensor([[[-1.0], [179.0]]]),
+        ...     ("next", "agents", "waiting"): torch.tensor([[False, True]]),
+        ...     ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
+        ... }, batch_size=[1])
+        >>> loss(td)["loss_value"]
+        tensor(8010.5000, grad_fn=<DivBackward0>)
+    """
+
+    def __init__(self, q_network: nn.Module, correlation: nn.Module, **kwargs):
+        super().__init__(q_network, **kwargs)
+        self.correlation = correlation
+
+    def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
+        reward, acting, update = self._waiting_rules(reward, waiting)
+        next_value = next_q.detach().max(-1).values  # V_j(s'_j), [B, n]
+        f = self.correlation(next_position)  # [n, n] or [B, n, n]
+        if self.waiting == "excluded":
+            f = f * acting.unsqueeze(-2)  # drop columns of waiting robots, [B, n, n]
+            f = f / f.sum(-1, keepdim=True).clamp_min(torch.finfo(f.dtype).tiny)
+        mixed = (f * next_value.unsqueeze(-2)).sum(-1)  # sum_j f(i,j) V_j, [B, n]
+        not_done = (~terminated).unsqueeze(-1).to(reward.dtype)  # [B, 1]
+        target = reward + self.gamma * not_done * mixed  # y_i, [B, n]
+        return target - q_taken, update
+
+
+class VDNLoss(MultiRobotTDLoss):
+    """Value decomposition (Sunehag et al., 2018): ``Q_tot = sum_i Q_i(s_i, a_i)``.
+
+    One TD error for the team, shared by every robot:
+
+        delta = sum_i R_i + gamma * (1 - terminated) * sum_j V_j(s'_j) - sum_j Q_j(s_j, a_j)
+
+    Under ``waiting="excluded"`` the waiting robots are left out of both sums; under ``frozen``
+    they stay in (their waiting-state values are 0) but are not updated.
+
+    The gradient of ``0.5 * delta^2`` moves every ``Q_j`` by the same ``delta``; in the tabular
+    step each robot's entry moves by ``alpha * delta``, so ``Q_tot`` moves by ``n * alpha * delta``
+    (see ``VDNConfig.step`` for the stable default).
+    """
+
+    def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
+        reward, acting, update = self._waiting_rules(reward, waiting)
+        member = acting.to(reward.dtype) if self.waiting == "excluded" else torch.ones_like(reward)
+        next_value = next_q.detach().max(-1).values  # V_j(s'_j), [B, n]
+        not_done = (~terminated).to(reward.dtype)  # [B]
+        delta = (
+            (reward * member).sum(-1)
+            + self.gamma * not_done * (next_value * member).sum(-1)
+            - (q_taken * member).sum(-1)
+        )  # [B] the team's TD error
+        return delta.unsqueeze(-1).expand_as(q_taken), update

@@ -11,6 +11,10 @@ duplicates.
 Implementation: each sample adds ``alpha * delta / count(entry)`` with ``index_add_`` into the
 flat table, so the cost is O(B n) per step, never O(table), and nothing synchronises with the
 host.
+
+**Hysteresis** (Matignon et al., 2007; the paper's reference [11]): with ``beta`` set, an entry
+whose mean TD error is negative moves with the smaller rate ``beta`` instead of ``alpha``, so a
+robot is slow to unlearn a good action after a teammate's exploratory miscoordination.
 """
 
 from __future__ import annotations
@@ -28,19 +32,24 @@ class TabularQUpdate:
         loss_module: provides ``td_error`` (e.g. :class:`~dcm_torchrl.objectives.MultiQLoss`)
             and owns ``q_network``, which must be a :class:`QTable`.
         alpha: learning rate in ``(0, 1]``.
+        beta: learning rate for negative TD errors (hysteretic learning); ``None``: ``alpha``.
     """
 
-    def __init__(self, loss_module, alpha: float):
+    def __init__(self, loss_module, alpha: float, beta: float | None = None):
         if not 0.0 < alpha <= 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+        if beta is not None and not 0.0 < beta <= 1.0:
+            raise ValueError(f"beta must be in (0, 1], got {beta}")
         table = loss_module.q_network
         if not isinstance(table, QTable):
             raise TypeError(f"TabularQUpdate needs a QTable, got {type(table).__name__}")
         self.loss = loss_module
         self.table = table
         self.alpha = float(alpha)
+        self.beta = None if beta is None else float(beta)
         n, S, A = table.table.shape
         self._counts = torch.zeros(n * S * A, device=table.table.device)  # scratch, kept at 0
+        self._sums = torch.zeros_like(self._counts) if beta is not None else None  # scratch
         self._base = torch.arange(n, device=table.table.device) * S  # [n] row offset per robot
 
     def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -66,12 +75,19 @@ class TabularQUpdate:
         index = self.flat_index(t.observation, t.action).reshape(-1)  # [B*n]
         weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
 
+        flat_delta = delta.reshape(-1)  # [B*n]
         self._counts.index_add_(0, index, weight)
         share = weight / self._counts[index].clamp_min(1.0)  # 1/count(entry) per updated sample
-        flat_table.index_add_(0, index, self.alpha * delta.reshape(-1) * share)
         self._counts.index_fill_(0, index, 0.0)
+        if self.beta is None:
+            rate = self.alpha
+        else:  # the sign of the entry's mean TD error picks its rate
+            self._sums.index_add_(0, index, flat_delta * share)
+            rate = torch.where(self._sums[index] < 0, self.beta, self.alpha)  # [B*n]
+            self._sums.index_fill_(0, index, 0.0)
+        flat_table.index_add_(0, index, rate * flat_delta * share)
 
-        # Each entry's dQ is alpha * mean(delta) over its samples; weighting samples by `share`
+        # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
         # counts every distinct entry once.
         dq = flat_table[index] - q_taken.reshape(-1)  # new minus old value of each sample's entry
         share = share.view_as(delta)  # [B, n]
