@@ -11,6 +11,9 @@ num_envs: 16
 total_steps: 20000
 device: cpu
 log_interval: 500
+eval_interval: 2000
+eval_steps: 1000
+eval_envs: 16
 progress: true
 exists: overwrite
 
@@ -26,4 +29,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, robots, algo, seed, progress, log_interval, exists, device]
+        exclude_keys: [env, robots, algo, seed, progress, log_interval, exists, device, eval_interval, eval_steps, eval_envs]

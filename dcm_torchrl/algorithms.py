@@ -25,7 +25,7 @@ from dcm_torchrl.config import (
 )
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.envs.base import Transition
-from dcm_torchrl.modules import BoltzmannPolicy, QTable
+from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy, QTable, Schedule
 from dcm_torchrl.objectives import (
     MultiQLoss,
     MultiRobotTDLoss,
@@ -38,11 +38,9 @@ from dcm_torchrl.objectives import (
 class NoUpdate:
     """The update of a fixed policy: changes nothing, reports no updated entries."""
 
-    def __init__(self, n_agents: int, device: torch.device):
-        self._zeros = torch.zeros(n_agents, device=device)
-
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
-        return {"dq_sum": self._zeros, "dq_abs_sum": self._zeros, "entries": self._zeros}
+        zeros = torch.zeros_like(t.reward)  # [B, n]
+        return {"dq": zeros, "share": zeros}
 
 
 @dataclass
@@ -50,7 +48,16 @@ class Learner:
     q_table: QTable
     loss: MultiRobotTDLoss | None
     update: TabularQUpdate | NoUpdate
-    policy: BoltzmannPolicy
+    policy: BoltzmannPolicy | EpsilonGreedyPolicy
+
+
+def make_policy(cfg: TabularQConfig, seed: int, device) -> BoltzmannPolicy | EpsilonGreedyPolicy:
+    """The exploration policy of a config: Boltzmann or epsilon-greedy, constant or annealed."""
+    if cfg.exploration == "boltzmann":
+        schedule = Schedule(cfg.temperature, cfg.temperature_final, cfg.anneal_steps, "geometric")
+        return BoltzmannPolicy(cfg.temperature, schedule=schedule, seed=seed, device=device)
+    schedule = Schedule(cfg.epsilon, cfg.epsilon_final, cfg.anneal_steps, "linear")
+    return EpsilonGreedyPolicy(cfg.epsilon, schedule=schedule, seed=seed, device=device)
 
 
 def _tabular_learner(
@@ -76,7 +83,7 @@ def _tabular_learner(
         q_table=q_table,
         loss=loss,
         update=TabularQUpdate(loss, alpha=cfg.alpha if alpha is None else alpha, beta=beta),
-        policy=BoltzmannPolicy(cfg.temperature, seed=seed, device=env.device),
+        policy=make_policy(cfg, seed, env.device),
     )
 
 
@@ -110,9 +117,7 @@ def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed: int) -> 
     q_table.table.data.copy_(env.reference_values().expand_as(q_table.table))
     # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
     policy = BoltzmannPolicy(1e-3, seed=seed, device=env.device)
-    return Learner(
-        q_table=q_table, loss=None, update=NoUpdate(env.n_robots, env.device), policy=policy
-    )
+    return Learner(q_table=q_table, loss=None, update=NoUpdate(), policy=policy)
 
 
 ALGORITHMS = {

@@ -92,7 +92,12 @@ class TabularQConfig:
     name: str = MISSING
     alpha: float = 0.9  # learning rate, in (0, 1]
     gamma: float = 0.9  # discount factor, in [0, 1)
-    temperature: float = 1.0  # Boltzmann temperature T (paper: 1), > 0
+    exploration: str = "boltzmann"  # boltzmann (paper eq. 15) | epsilon_greedy
+    temperature: float = 1.0  # Boltzmann temperature T (paper: 1), > 0; the start if annealed
+    temperature_final: float | None = None  # anneal T geometrically to this (None: constant)
+    epsilon: float = 0.1  # epsilon_greedy: exploration rate; the start if annealed
+    epsilon_final: float | None = None  # anneal epsilon linearly to this (None: constant)
+    anneal_steps: int = 0  # steps (per environment) over which T or epsilon is annealed
     waiting: str = "frozen"  # how waiting robots take part: frozen | excluded | learn
     waiting_reward: float = -1.0  # a waiting robot's reward under waiting=learn
     init_q: float = 0.0  # initial value of every table entry
@@ -104,9 +109,21 @@ class TabularQConfig:
         _check(
             0.0 <= self.gamma < 1.0, f"algo.gamma={self.gamma} is not allowed; it must be in [0, 1)"
         )
+        _check_choice("algo.exploration", self.exploration, ("boltzmann", "epsilon_greedy"))
+        for key in ("temperature", "temperature_final"):
+            value = getattr(self, key)
+            _check(
+                value is None or value > 0.0, f"algo.{key}={value} is not allowed; it must be > 0"
+            )
+        for key in ("epsilon", "epsilon_final"):
+            value = getattr(self, key)
+            _check(
+                value is None or 0.0 <= value <= 1.0,
+                f"algo.{key}={value} is not allowed; it must be in [0, 1]",
+            )
         _check(
-            self.temperature > 0.0,
-            f"algo.temperature={self.temperature} is not allowed; it must be > 0",
+            self.anneal_steps >= 0,
+            f"algo.anneal_steps={self.anneal_steps} is not allowed; it must be >= 0",
         )
         _check_choice("algo.waiting", self.waiting, WAITING_MODES)
 
@@ -185,6 +202,9 @@ class TrainConfig:
     total_steps: int = 20_000  # joint steps per environment
     device: str = "cpu"  # torch device: cpu, cuda, cuda:1, ...
     log_interval: int = 500  # steps per environment between TensorBoard points
+    eval_interval: int = 2000  # steps between greedy evaluations (0: none)
+    eval_steps: int = 1000  # joint steps of one greedy evaluation
+    eval_envs: int = 16  # environments of the evaluation env
     progress: bool = True  # show a progress bar
     exists: str = "overwrite"  # an existing run directory: overwrite | error
 
@@ -199,6 +219,10 @@ class TrainConfig:
             f"log_interval={self.log_interval} is not allowed; it must be >= 1",
         )
         _check_choice("exists", self.exists, ("overwrite", "error"))
+        for key in ("eval_interval", "eval_steps", "eval_envs"):
+            value = getattr(self, key)
+            minimum = 0 if key == "eval_interval" else 1
+            _check(value >= minimum, f"{key}={value} is not allowed; it must be >= {minimum}")
 
 
 #: Registries: config name -> schema.

@@ -26,11 +26,13 @@ from omegaconf import OmegaConf
 from dcm_torchrl.algorithms import build_learner
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
+from dcm_torchrl.evaluation import GreedyEvaluator, table_lookup
 from dcm_torchrl.io import save_torch, write_json, write_text
 from dcm_torchrl.metrics import TrainingMetrics
 
-#: Seed offset of the action-selection generator, so it never shares a stream with the env's.
+#: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
 POLICY_SEED_OFFSET = 1_000_003
+EVAL_SEED_OFFSET = 2_000_003
 #: Files a run writes; ``prepare_run_dir`` removes them before a run with ``exists=overwrite``.
 RUN_FILES = ("summary.json", "qtable.pt", "config.yaml")
 
@@ -69,20 +71,37 @@ class Trainer:
             cfg.env, n_robots=cfg.robots, num_envs=cfg.num_envs, device=self.device, seed=cfg.seed
         )
         self.learner = build_learner(cfg.algo, self.env, seed=cfg.seed + POLICY_SEED_OFFSET)
-        self.metrics = TrainingMetrics(cfg.num_envs, cfg.robots, self.env.success_name, self.device)
+        self.metrics = TrainingMetrics(
+            cfg.num_envs, cfg.robots, self.env.success_name, self.device, self.env.phase_names
+        )
         self.step_count = 0
         self.history: dict[str, list[float]] = {}
+        self.eval_history: dict[str, list[float]] = {}
         self.env.reset()
+        self.evaluator = None
+        if cfg.eval_interval > 0:
+            eval_env = make_env(
+                cfg.env,
+                n_robots=cfg.robots,
+                num_envs=cfg.eval_envs,
+                device=self.device,
+                seed=cfg.seed + EVAL_SEED_OFFSET,
+            )
+            eval_env.reset()
+            eval_env.adopt_layout(self.env)
+            self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
+        self._reference_eval: dict[str, float] | None = None
 
     # ------------------------------------------------------------------ the loop
     def train_step(self):
         """One joint step of every environment, with its update."""
+        self.learner.policy.set_step(self.step_count)
         observation, _ = self.env.observation()  # [B, n]
         q = self.learner.q_table(observation)  # [B, n, A]
         action = self.learner.policy.sample(q)  # [B, n]
         t = self.env.step_tensors(action)
         stats = self.learner.update.step(t)
-        self.metrics.record(t, stats)
+        self.metrics.record(t, stats, self.env.phase_of(t.observation))
         self.env.reset_finished(t.terminated | t.truncated)
         self.step_count += 1
         return t
@@ -121,6 +140,11 @@ class Trainer:
                     now = time.perf_counter()
                     self._log(writer, window_steps / max(now - window_start, 1e-9), progress)
                     window_start, window_steps = now, 0
+                if self.evaluator is not None and (
+                    self.step_count % cfg.eval_interval == 0 or self.step_count == cfg.total_steps
+                ):
+                    self.evaluate(writer)
+                    window_start = time.perf_counter()  # evaluation time is not training time
                 elif progress is not None and self.step_count % 100 == 0:
                     progress.update(100)
         except KeyboardInterrupt:
@@ -137,6 +161,37 @@ class Trainer:
             raise KeyboardInterrupt
         return summary
 
+    # ------------------------------------------------------------------ evaluation
+    def reference_evaluation(self) -> dict[str, float]:
+        """Greedy evaluation of the env's hand-coded policy (computed once), plus the BFS optimum."""
+        if self._reference_eval is None:
+            env, out = self.env, {}
+            if hasattr(env, "reference_values"):
+                reference = table_lookup(env.reference_values())
+                result = self.evaluator.evaluate(reference, self.cfg.eval_steps)
+                out = {f"reference_{k}": v for k, v in result.items()}
+            if hasattr(env, "shortest_steps"):
+                out["shortest_steps"] = float(env.shortest_steps())
+            self._reference_eval = out
+        return self._reference_eval
+
+    def evaluate(self, writer=None) -> dict[str, float]:
+        """Greedy evaluation of the current tables, logged under ``eval/``."""
+        result = self.evaluator.evaluate(self.learner.q_table, self.cfg.eval_steps)
+        result.update(self.reference_evaluation())
+        if "steps_to_finish" in result and "shortest_steps" in result:
+            result["steps_to_finish_over_shortest"] = (
+                result["steps_to_finish"] / result["shortest_steps"]
+            )
+        self.eval_history.setdefault("step", []).append(self.step_count)
+        for key, value in result.items():
+            self.eval_history.setdefault(key, []).append(value)
+            if writer is not None:
+                writer.add_scalar(f"eval/{key}", value, self.step_count)
+        if writer is not None:
+            writer.flush()
+        return result
+
     # ------------------------------------------------------------------ logging
     def _log(self, writer, steps_per_second: float, progress) -> None:
         window = self.metrics.pop_window(self.cfg.num_envs)
@@ -145,7 +200,7 @@ class Trainer:
         window["agent_steps_per_second"] = steps_per_second * self.cfg.num_envs * self.cfg.robots
         self.history.setdefault("step", []).append(step)
         for key, value in window.items():
-            if not key.startswith("robot_"):
+            if "robot_" not in key:  # per-robot curves go to TensorBoard only
                 self.history.setdefault(key, []).append(value)
         if writer is not None:
             for key, value in window.items():
@@ -181,8 +236,12 @@ class Trainer:
             "interrupted": interrupted,
             "wall_time_s": wall_time,
             "success_metric": success_key,
-            "final": {success_key: sum(tail) / len(tail) if tail else float("nan")},
+            "final": {
+                success_key: sum(tail) / len(tail) if tail else float("nan"),
+                **{f"eval/{k}": v[-1] for k, v in self.eval_history.items() if k != "step"},
+            },
             "history": self.history,
+            "eval_history": self.eval_history,
             "config": self._config_dict(),
         }
 

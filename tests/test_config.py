@@ -79,3 +79,25 @@ def test_unknown_env_fails_listing_the_choices():
 def test_unknown_top_level_key_fails():
     with pytest.raises((ConfigCompositionException, ConfigKeyError)):
         load("robot=3")
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("algo.exploration=softmax", "algo.exploration='softmax'"),
+        ("algo.epsilon=1.5", "algo.epsilon=1.5 is not allowed; it must be in [0, 1]"),
+        ("algo.temperature_final=0", "algo.temperature_final=0.0 is not allowed"),
+        ("algo.anneal_steps=-1", "algo.anneal_steps=-1"),
+        ("algo=vdn algo.step=half", "algo.step='half'"),
+        ("algo=hysteretic algo.beta=0", "algo.beta=0.0 is not allowed; it must be in (0, 1]"),
+        ("eval_steps=0", "eval_steps=0 is not allowed"),
+        (
+            "env=box_pushing env.layout=S..",
+            "env.layout is not a valid map: layout must have exactly one 'E'",
+        ),
+    ],
+)
+def test_more_bad_values(override, message):
+    with pytest.raises(ValueError) as err:
+        load(*override.split())
+    assert message in str(err.value)

@@ -54,3 +54,38 @@ def test_epsilon_greedy_rate():
     q = torch.tensor([0.0, 1.0, 0.0, 0.0]).expand(100_000, 4)
     a = EpsilonGreedyPolicy(epsilon=0.2, seed=0).sample(q)
     assert abs((a == 1).float().mean() - (0.8 + 0.2 / 4)) < 0.01
+
+
+def test_schedules():
+    from dcm_torchrl.modules import Schedule
+
+    lin = Schedule(1.0, 0.05, steps=100, kind="linear")
+    assert [lin(0), lin(50), lin(100), lin(1000)] == [1.0, 0.525, 0.05, 0.05]
+    geo = Schedule(100.0, 1.0, steps=10, kind="geometric")
+    assert geo(0) == 100.0 and abs(geo(5) - 10.0) < 1e-9 and abs(geo(10) - 1.0) < 1e-9
+    assert Schedule(0.3)(10**6) == 0.3 and Schedule(0.3, 0.1, steps=0)(5) == 0.3
+    import pytest
+
+    with pytest.raises(ValueError, match="positive"):
+        Schedule(0.0, 1.0, steps=10, kind="geometric")
+
+
+def test_policies_follow_their_schedule():
+    from dcm_torchrl.modules import Schedule
+
+    p = BoltzmannPolicy(schedule=Schedule(100.0, 1.0, 10, "geometric"), seed=0)
+    assert p.temperature == 100.0
+    p.set_step(10)
+    assert p.temperature == 1.0
+    e = EpsilonGreedyPolicy(schedule=Schedule(1.0, 0.0, 4), seed=0)
+    e.set_step(2)
+    assert e.epsilon == 0.5
+
+
+def test_greedy_random_ties_is_uniform_over_maxima():
+    from dcm_torchrl.modules import greedy_random_ties
+
+    q = torch.tensor([1.0, 3.0, 3.0, 0.0]).expand(40_000, 4)
+    a = greedy_random_ties(q, torch.Generator().manual_seed(0))
+    counts = torch.bincount(a, minlength=4)
+    assert counts[0] == 0 and counts[3] == 0 and abs(counts[1] / 40_000 - 0.5) < 0.02

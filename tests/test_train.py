@@ -189,3 +189,52 @@ def test_every_algorithm_on_every_env_through_train_py(tmp_path):
         (a, e) for a in ALGO_CONFIGS for e in ENV_CONFIGS
     }
     assert all(s["completed"] and s["history"]["step"] == [10, 20, 30] for s in summaries)
+
+
+def test_box_pushing_logs_phase_split_dq_and_greedy_evaluation(tmp_path):
+    cfg = config(
+        "env=box_pushing",
+        "robots=2",
+        "num_envs=4",
+        "total_steps=400",
+        "log_interval=100",
+        "eval_interval=200",
+        "eval_steps=60",
+        "eval_envs=2",
+    )
+    trainer = Trainer(cfg)
+    summary = trainer.train(run_dir=tmp_path / "run")
+    scalars = read_scalars(tmp_path / "run")
+    for tag in [
+        "train/search/dq_mean",
+        "train/search/dq_abs_mean",
+        "train/push/dq_abs_mean",
+        "train/search/robot_1/dq_mean",
+        "train/tasks_per_1000_steps",
+        "eval/tasks_per_1000_steps",
+        "eval/reference_tasks_per_1000_steps",
+        "eval/shortest_steps",
+    ]:
+        assert tag in scalars, tag
+    assert summary["eval_history"]["step"] == [200, 400]
+    # The evaluation env uses the training env's box, with a random stream of its own.
+    assert trainer.evaluator.env.box_home() == trainer.env.box_home()
+    reference = trainer.reference_evaluation()
+    assert reference["reference_steps_to_finish"] == reference["shortest_steps"]
+
+
+def test_exploration_schedule_is_applied_by_the_trainer():
+    cfg = config(
+        "robots=2",
+        "num_envs=2",
+        "total_steps=100",
+        "log_interval=50",
+        "eval_interval=0",
+        "algo.exploration=epsilon_greedy",
+        "algo.epsilon=1.0",
+        "algo.epsilon_final=0.0",
+        "algo.anneal_steps=50",
+    )
+    trainer = Trainer(cfg)
+    trainer.train()
+    assert trainer.learner.policy.epsilon == 0.0

@@ -79,6 +79,8 @@ class MultiRobotGridEnv(EnvBase):
     batch_locked = True
     #: What one termination is called in metrics, e.g. ``"captures"``.
     success_name: str = "successes"
+    #: Names of the learning phases whose dQ is logged apart (see :meth:`phase_of`).
+    phase_names: tuple[str, ...] = ()
     n_actions = grid.N_MOVES
 
     def __init__(
@@ -227,6 +229,16 @@ class MultiRobotGridEnv(EnvBase):
             return
         spawn = self._next_spawn if self._next_spawn is not None else self._fresh_state()
         self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
+
+    def phase_of(self, observation: torch.Tensor) -> torch.Tensor | None:
+        """Phase index of each state ``[*B]`` (into :attr:`phase_names`, -1 for none), or None."""
+        return None
+
+    def adopt_layout(self, other: MultiRobotGridEnv) -> None:
+        """Makes this env's episodes use ``other``'s fixed layout (e.g. the box's cell).
+
+        An evaluation env needs the training env's map but a random stream of its own.
+        """
 
     # ------------------------------------------------------------------ lean path (trainer)
     def step_tensors(self, action: torch.Tensor) -> Transition:

@@ -63,6 +63,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
     """
 
     success_name = "tasks"
+    phase_names = ("search", "push")
 
     def __init__(
         self,
@@ -94,6 +95,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         self.exit_reward = float(exit_reward)
         self.redraw_box = bool(redraw_box)
         self._draw_home = True
+        self._fixed_home: int | None = None  # set by adopt_layout
         super().__init__(
             n_robots=n_robots,
             num_envs=num_envs,
@@ -140,6 +142,9 @@ class BoxPushingEnv(MultiRobotGridEnv):
         B, n, dev = self.num_envs, self.n_robots, self.device
         if self.redraw_box:
             home = self._draw_box_cells(B)  # [B]
+        elif self._fixed_home is not None and (self._draw_home or self._state is None):
+            home = torch.full((B,), self._fixed_home, dtype=torch.int64, device=dev)
+            self._draw_home = False
         elif self._draw_home or self._state is None:
             home = self._draw_box_cells(1).expand(B).clone()  # one box for the whole batch
             self._draw_home = False
@@ -209,6 +214,14 @@ class BoxPushingEnv(MultiRobotGridEnv):
         """0 for search states, 1 for push states, -1 for the waiting state; ``[*B]`` int64."""
         phase = (observation >= self.n_cells).long()
         return phase.masked_fill(observation == self.waiting_state, -1)
+
+    def adopt_layout(self, other: MultiRobotGridEnv) -> None:
+        if self.redraw_box:
+            return  # every episode draws its own box anyway
+        self._fixed_home = other.box_home()
+        self._draw_home = True
+        if self._state is not None:
+            self._reset_where(None)
 
     def box_home(self) -> int:
         """The box's cell (flat index) of environment 0."""

@@ -1,6 +1,20 @@
 """Q-value modules and action selection."""
 
-from dcm_torchrl.modules.exploration import BoltzmannPolicy, EpsilonGreedyPolicy, boltzmann_sample
+from dcm_torchrl.modules.exploration import (
+    BoltzmannPolicy,
+    EpsilonGreedyPolicy,
+    Schedule,
+    boltzmann_sample,
+    greedy_random_ties,
+)
 from dcm_torchrl.modules.qtable import QTable, q_value_module
 
-__all__ = ["BoltzmannPolicy", "EpsilonGreedyPolicy", "QTable", "boltzmann_sample", "q_value_module"]
+__all__ = [
+    "BoltzmannPolicy",
+    "EpsilonGreedyPolicy",
+    "QTable",
+    "Schedule",
+    "boltzmann_sample",
+    "greedy_random_ties",
+    "q_value_module",
+]

@@ -60,9 +60,9 @@ class TabularQUpdate:
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         """Updates the table from one batched transition.
 
-        Returns per-robot statistics over the entries updated in this step, as tensors (no sync):
-        ``dq_sum [n]`` (sum of signed dQ over updated entries), ``dq_abs_sum [n]`` and
-        ``entries [n]`` (how many distinct entries were updated).
+        Returns, per sample, as tensors (no sync): ``dq [B, n]``, the change of the sample's
+        entry, and ``share [B, n]``, ``1 / (samples that hit the entry)`` (0 where the robot was
+        not updated), so that ``sum(share * x)`` sums ``x`` over distinct updated entries.
         """
         table = self.table.table.data  # [n, S, A]
         flat_table = table.view(-1)
@@ -88,12 +88,6 @@ class TabularQUpdate:
         flat_table.index_add_(0, index, rate * flat_delta * share)
 
         # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
-        # counts every distinct entry once.
+        # (1/count) counts every distinct entry once in the statistics.
         dq = flat_table[index] - q_taken.reshape(-1)  # new minus old value of each sample's entry
-        share = share.view_as(delta)  # [B, n]
-        dq = dq.view_as(delta)
-        return {
-            "dq_sum": (share * dq).sum(0),  # [n]
-            "dq_abs_sum": (share * dq.abs()).sum(0),  # [n]
-            "entries": share.sum(0),  # [n]
-        }
+        return {"dq": dq.view_as(delta), "share": share.view_as(delta)}  # [B, n] each

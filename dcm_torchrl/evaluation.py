@@ -1,0 +1,60 @@
+"""Greedy evaluation: how well does the learned policy do when it stops exploring?
+
+Training curves mix learning with exploration (Boltzmann at T = 1 keeps trying bad moves), so
+they understate what the tables have learned, and a decaying dQ says nothing about it. The
+evaluator runs the greedy policy of the current tables (ties broken at random) on an
+environment of its own, with the training env's layout but its own random stream, and reports
+successes per 1000 steps and the mean number of steps to finish, next to the hand-coded
+reference policy and, for box pushing, the BFS optimum.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dcm_torchrl.envs import MultiRobotGridEnv
+from dcm_torchrl.modules import greedy_random_ties
+
+
+class GreedyEvaluator:
+    """Runs ``steps`` joint steps of a greedy policy on ``env`` (all of its environments).
+
+    Args:
+        env: the evaluation env (its own instance; see :meth:`MultiRobotGridEnv.adopt_layout`).
+        seed: seeds the tie-breaking generator.
+    """
+
+    def __init__(self, env: MultiRobotGridEnv, seed: int):
+        self.env = env
+        self.generator = torch.Generator(device=env.device).manual_seed(seed)
+
+    @torch.no_grad()
+    def evaluate(self, q_values, steps: int) -> dict[str, float]:
+        """``q_values``: a callable ``[B, n] states -> [B, n, A]`` (a QTable, or a fixed table)."""
+        env = self.env
+        env.reset()
+        length = torch.zeros(env.num_envs, device=env.device)  # [B]
+        sums = torch.zeros(3, device=env.device)  # successes, truncations, length sum of successes
+        for _ in range(steps):
+            observation, _ = env.observation()
+            t = env.step_tensors(greedy_random_ties(q_values(observation), self.generator))
+            length += 1
+            sums += torch.stack(
+                (t.terminated.sum(), t.truncated.sum(), (length * t.terminated).sum())
+            ).to(sums.dtype)
+            length *= ~(t.terminated | t.truncated)
+            env.reset_finished(t.terminated | t.truncated)
+        successes, truncations, length_sum = sums.tolist()
+        out = {
+            f"{env.success_name}_per_1000_steps": 1000.0 * successes / (steps * env.num_envs),
+            "episodes_finished": successes,
+            "episodes_truncated": truncations,
+        }
+        if successes > 0:
+            out["steps_to_finish"] = length_sum / successes
+        return out
+
+
+def table_lookup(values: torch.Tensor):
+    """A fixed ``[S, A]`` table (e.g. ``env.reference_values()``) as a ``q_values`` callable."""
+    return lambda observation: values[observation]  # [B, n, A]
