@@ -1,9 +1,14 @@
 # Root config of `python train.py`. Every key is documented in docs/configuration.md.
 defaults:
   - train_schema
+  - _self_
   - env: moving_target
   - algo: dcm
-  - _self_
+  # Run settings of the env (e.g. box pushing: 2 robots) when conf/env_defaults/<env>.yaml exists.
+  - optional env_defaults: ${env}
+  # Tuned settings for an (env, algo) pair when conf/preset/<env>_<algo>.yaml exists;
+  # `preset=paper` selects the paper's literal settings instead.
+  - optional preset: ${env}_${algo}
 
 robots: 8
 seed: 0
