@@ -1,4 +1,4 @@
-"""A real (tiny) Hydra multirun, then scripts/compare.py on its output."""
+"""A real (tiny) parallel Hydra multirun (joblib launcher), then scripts/compare.py on it."""
 
 from __future__ import annotations
 
