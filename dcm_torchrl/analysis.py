@@ -652,6 +652,9 @@ def analyze(cfg, n: int, *, matrix=None, samples=1000, grid_size=10, seed=0, emp
         for case, terminal in (("self-loop", False), ("terminal", True))
         for piece, rate_name, rate, system in linearise(cfg, n, f, terminal)
     ]
+    if layouts:  # the rows show one layout: say which
+        for c in cases:
+            c["piece"] = c["piece"] or f"worst of {samples} layouts"
     report = {
         "algo": algo_label(cfg, matrix),
         "name": cfg.name,
@@ -734,12 +737,15 @@ def format_report(report: dict) -> str:
         )
     if "vdn" in report:
         v = report["vdn"]
-        crit = {k: v[f"critical_robots_{k}"] for k in ("self_loop", "terminal")}
+        crit = {}
+        for case, when in (("self_loop", "s n (1 - gamma) >= 2"), ("terminal", "s n >= 2")):
+            first = v[f"critical_robots_{case}"]
+            crit[case] = f"unstable ({when}) from n = {first}" if first else "never unstable"
         lines.append(
-            f"- VDN step={v['step']}: s={v['s']:.4g}; factor of the sum 1 - s n (1 - gamma) = "
-            f"{v['factor_self_loop']:.4g} (self-loop), 1 - s n = {v['factor_terminal']:.4g} "
-            f"(terminal); unstable (s n (1-gamma) >= 2) from n = {crit['self_loop'] or 'never'} "
-            f"(self-loop), n = {crit['terminal'] or 'never'} (terminal)"
+            f"- VDN step={v['step']}: s={v['s']:.4g}; the sum moves by the factor "
+            f"1 - s n (1 - gamma) = {v['factor_self_loop']:.4g} per step on a self-loop "
+            f"({crit['self_loop']}), 1 - s n = {v['factor_terminal']:.4g} on a terminal "
+            f"transition ({crit['terminal']})"
         )
     if report.get("layouts"):
         lay = report["layouts"]
@@ -893,21 +899,26 @@ def _circle(ax, centre: float, radius: float, **style) -> None:
     ax.plot(centre + radius * theta.cos(), radius * theta.sin(), **style)
 
 
-def _points(ax, eig: torch.Tensor, shift: float = 0.0, **style) -> None:
+def _points(ax, eig: torch.Tensor, shift: float = 0.0, text_offset=(4, 4), **style) -> None:
     """Eigenvalues as markers, with their multiplicity written next to them."""
     groups = group_eigenvalues(eig + shift)
     ax.scatter([z.real for z, _ in groups], [z.imag for z, _ in groups], **style)
     for z, k in groups:
         if k > 1:
             ax.annotate(
-                f"x{k}", (z.real, z.imag), textcoords="offset points", xytext=(4, 4), fontsize=7
+                f"x{k}",
+                (z.real, z.imag),
+                textcoords="offset points",
+                xytext=text_offset,
+                fontsize=7,
+                color=style.get("color"),
             )
 
 
 def plot_report(report: dict, path) -> None:
     """Two complex planes: eig(A) against Re = 0, eig(I + A) against the unit circle."""
     plt = _pyplot()
-    fig, (ax_a, ax_m) = plt.subplots(1, 2, figsize=(10.5, 4.6))
+    fig, (ax_a, ax_m) = plt.subplots(1, 2, figsize=(10.5, 5.4))
     first = report["cases"][0]
     if report.get("bound"):  # where any row-stochastic f puts the eigenvalues
         a, g = first["rate"], report["gamma"]
@@ -923,8 +934,9 @@ def plot_report(report: dict, path) -> None:
         label = f"{c['case']}" + (f", {c['piece']}" if c["piece"] else "")
         style = {"marker": markers[c["case"]], "color": f"C{i}", "label": label, "zorder": 3}
         eig = _complex(c["eig_A"])
-        _points(ax_a, eig, **style)
-        _points(ax_m, eig, shift=1.0, **style)
+        offset = (4, 4 - 12 * i)  # rows sharing an eigenvalue keep their "xk" apart
+        _points(ax_a, eig, text_offset=offset, **style)
+        _points(ax_m, eig, shift=1.0, text_offset=offset, **style)
     ax_a.axvline(0, color="tab:red", lw=1, label="Re = 0 (continuous-time boundary)")
     _circle(ax_m, 0.0, 1.0, color="tab:red", lw=1, label="unit circle (discrete-time boundary)")
     ax_m.axvline(1, color="tab:red", lw=0.8, ls=":", label="Re = 1, i.e. Re(A) = 0")
@@ -935,7 +947,7 @@ def plot_report(report: dict, path) -> None:
         ax.set_ylabel("Im")
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)
     fig.suptitle(
         f"{report['algo']}, n={report['robots']}, alpha={report['alpha']:g}, gamma={report['gamma']:g}"
     )
