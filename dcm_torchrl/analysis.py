@@ -969,7 +969,7 @@ def plot_sweep(result: dict, path, xlim=(-1.3, 1.15)) -> None:
     ax_r.axvspan(-1, 1, color="tab:green", alpha=0.08, label="|.| < 1: the update converges")
     for y, (_, c) in enumerate(rows):
         eig = _complex(c["eig_A"]) + 1.0
-        for z, k in group_eigenvalues(eig):
+        for g, (z, k) in enumerate(group_eigenvalues(eig)):
             x = min(max(z.real, xlim[0] + 0.03), xlim[1] - 0.03)
             clipped = x != z.real
             ax_r.scatter(
@@ -987,7 +987,7 @@ def plot_sweep(result: dict, path, xlim=(-1.3, 1.15)) -> None:
                 text,
                 (x, y),
                 textcoords="offset points",
-                xytext=(4, 5) if clipped else (0, 5),
+                xytext=(4, 5) if clipped else (0, 5 if g % 2 == 0 else -11),  # neighbours apart
                 fontsize=6,
                 ha="left" if clipped else "center",
             )
