@@ -13,8 +13,6 @@ dynamic f) to ``out``; with ``sweep=true``: ``sweep.md``, ``sweep.json``, ``spec
 ``vdn_step.png`` and ``neighbors.png``.
 """
 
-from __future__ import annotations
-
 import re
 import sys
 from dataclasses import dataclass
