@@ -407,6 +407,7 @@ def record(results: list, name: str, env: str, level: str, B: int, n: int, m: di
         "iters": m["iters"],
         "times_s": m["times_s"],
         "peak_mem_mb": mem,
+        "load_1min": os.getloadavg()[0],  # other work on the machine skews the numbers
     }
     results.append(row)
     spread = (max(m["times_s"]) - min(m["times_s"])) / statistics.median(m["times_s"])
@@ -612,8 +613,15 @@ def format_report(data: dict) -> str:
         f"Load average (1/5/15 min) at start {load}, at end {load_end}. "
         f"Median of {s['repeats']} repetitions of ~{s['seconds']} s each; "
         f"the whole run took {data['wall_s']:.0f} s.",
-        "",
     ]
+    busy = max([r["load_1min"] for r in res], default=0.0)
+    if m["load_avg_start"][0] > 0.5 or busy > m["torch_threads"] + 0.5:
+        out.append(
+            "**Measured under load**: other work was running (1-min load "
+            f"{m['load_avg_start'][0]:.2f} at start, up to {busy:.2f} during the run, which "
+            f"itself adds up to {m['torch_threads']}); treat the numbers as pessimistic and noisy."
+        )
+    out.append("")
     pkg = [r for r in res if r["impl"] == "package" and r["level"] == "train"]
 
     out += [
@@ -825,7 +833,8 @@ def main(argv=None) -> int:
     machine = machine_info(device)
     print(
         f"# {machine['cpu']} | {machine['cpu_count']} CPUs | torch {machine['torch']} "
-        f"({machine['torch_threads']} threads) | device {device} | load {machine['load_avg_start']}",
+        f"({machine['torch_threads']} threads) | device {device} | "
+        f"load {' / '.join(f'{x:.2f}' for x in machine['load_avg_start'])}",
         flush=True,
     )
     start = time.perf_counter()
