@@ -643,7 +643,7 @@ def format_report(data: dict) -> str:
                     fmt_rate(get[("package", k[0], lv, k[1], k[2])]["agent_steps_per_s"])
                     for lv in LEVELS
                 ),
-                f"{r['ns_per_agent_step']:.0f}",
+                f"{r['ns_per_agent_step']:,.0f}",
                 f"{r['peak_mem_mb']:.0f}",
             ]
         )
@@ -736,7 +736,7 @@ def format_report(data: dict) -> str:
             cells = [str(B)]
             for n in ns:
                 r = get.get(("package", env_name, "train", B, n))
-                cells.append(f"{r['ns_per_agent_step']:.0f}" if r else "-")
+                cells.append(f"{r['ns_per_agent_step']:,.0f}" if r else "-")
             rows.append(cells)
         out += [
             f"### Cost per agent-step, ns, `train` ({env_name}): rows B, columns n",
