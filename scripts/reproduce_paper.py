@@ -161,6 +161,28 @@ def _band(ax, steps, curves, label, color, linestyle="-"):
 COLORS = {"dcm": "tab:blue", "iql": "tab:red", "vdn": "tab:green", "reference": "0.3"}
 
 
+def _finish(ax, title: str, ylabel: str | None = None) -> None:
+    ax.set_title(title)
+    ax.set_xlabel("environment steps")
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+
+
+def _plot_group(ax, g: RunGroup, label: str, reference_name: str) -> None:
+    """One learner's band, or the reference policy's dashed line."""
+    is_reference = label == "reference"
+    _band(
+        ax,
+        g.steps,
+        g.curves,
+        reference_name if is_reference else label,
+        COLORS.get(label, "k"),
+        "--" if is_reference else "-",
+    )
+
+
 def _groups(runs_dir: Path, experiment: str, metric: str | None = None) -> dict[tuple, RunGroup]:
     groups = group_runs(find_summaries([runs_dir / experiment]), metric, final_fraction=0.2)
     return {(g.env, g.robots, g.label): g for g in groups}
@@ -182,10 +204,7 @@ def figure_dq(runs_dir: Path, out: Path) -> dict:
                 c = torch.tensor(g.curves)
                 facts[(label, metric)] = (c[:, :2].mean().item(), c[:, -2:].mean().item())
             ax.axhline(0.0, color="k", linewidth=0.6)
-            ax.set_title(f"{phase} phase: mean {'|dQ|' if 'abs' in kind else 'dQ'}")
-            ax.set_xlabel("environment steps")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+            _finish(ax, f"{phase} phase: mean {'|dQ|' if 'abs' in kind else 'dQ'}")
     fig.suptitle("Fig. 2 / 3: mean dQ of two robots, box task, alpha = gamma = 0.9, T = 1")
     fig.tight_layout()
     _save(fig, out / "fig2_fig3_dq.png")
@@ -205,21 +224,9 @@ def figure_tasks(runs_dir: Path, out: Path) -> dict:
         strict=True,
     ):
         for (_, _, label), g in sorted(_groups(runs_dir, experiment).items()):
-            style = "--" if label == "reference" else "-"
-            _band(
-                ax,
-                g.steps,
-                g.curves,
-                "BFS" if label == "reference" else label,
-                COLORS.get(label, "k"),
-                style,
-            )
+            _plot_group(ax, g, label, "BFS")
             facts[(experiment, label)] = sum(g.finals) / len(g.finals)
-        ax.set_title(f"Fig. 4: box task, {title}")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("tasks per 1000 steps")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _finish(ax, f"Fig. 4: box task, {title}", "tasks per 1000 steps")
     fig.tight_layout()
     _save(fig, out / "fig4_tasks.png")
     plt.close(fig)
@@ -237,15 +244,7 @@ def figure_captures(runs_dir: Path, out: Path, robots) -> dict:
             g = groups.get(("moving_target", n, label))
             if g is None:
                 continue
-            style = "--" if label == "reference" else "-"
-            _band(
-                ax,
-                g.steps,
-                g.curves,
-                "chaser" if label == "reference" else label,
-                COLORS[label],
-                style,
-            )
+            _plot_group(ax, g, label, "chaser")
             mean = torch.tensor(g.curves, dtype=torch.float64).mean(0)
             final = sum(g.finals) / len(g.finals)
             half = next(
@@ -257,11 +256,7 @@ def figure_captures(runs_dir: Path, out: Path, robots) -> dict:
                 "half_step": half,
                 "oscillation": (tail.std() / tail.mean().clamp_min(1e-9)).item(),
             }
-        ax.set_title(f"Fig. 7: {n} robots, one environment")
-        ax.set_xlabel("environment steps")
-        ax.set_ylabel("captures per 1000 steps")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _finish(ax, f"Fig. 7: {n} robots, one environment", "captures per 1000 steps")
     fig.tight_layout()
     _save(fig, out / "fig7_captures.png")
     plt.close(fig)

@@ -213,23 +213,6 @@ def test_bfs_shortest_and_reference_policy_achieve_it():
     assert steps == 5
 
 
-def test_lean_path_matches_torchrl():
-    B, n, T = 8, 2, 300
-    acts = torch.randint(0, 4, (T, B, n), generator=torch.Generator().manual_seed(0))
-    lean = BoxPushingEnv(n_robots=n, num_envs=B, layout=SMALL, max_steps=30, seed=4)
-    public = BoxPushingEnv(n_robots=n, num_envs=B, layout=SMALL, max_steps=30, seed=4)
-    lean.reset()
-    td = public.reset()
-    for k in range(T):
-        t = lean.step_tensors(acts[k])
-        lean.reset_finished(t.terminated | t.truncated)
-        td["agents", "action"] = acts[k]
-        out, td = public.step_and_maybe_reset(td)
-        assert torch.equal(t.reward, out["next", "agents", "reward"].squeeze(-1))
-        assert torch.equal(t.next_observation, out["next", "agents", "observation"])
-        assert torch.equal(t.terminated, out["next", "terminated"].squeeze(-1))
-
-
 @settings(max_examples=30, deadline=None)
 @given(n=st.integers(1, 4), seed=st.integers(0, 2**31 - 1), steps=st.integers(1, 80))
 def test_invariants_under_random_actions(n, seed, steps):

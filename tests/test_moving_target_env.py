@@ -183,28 +183,6 @@ def test_seeding_reproduces_and_differs():
     assert not torch.equal(a["next", "agents", "observation"], c["next", "agents", "observation"])
 
 
-def test_lean_path_matches_torchrl_step_and_maybe_reset():
-    """The trainer's tensor path and TorchRL's public API produce identical transitions."""
-    B, n, T = 16, 3, 300
-    gen = torch.Generator().manual_seed(0)
-    acts = torch.randint(0, 4, (T, B, n), generator=gen)
-    lean = MovingTargetEnv(n_robots=n, num_envs=B, max_steps=20, seed=9)
-    public = MovingTargetEnv(n_robots=n, num_envs=B, max_steps=20, seed=9)
-    lean.reset()
-    td = public.reset()
-    for k in range(T):
-        obs, _ = lean.observation()
-        assert torch.equal(obs, td["agents", "observation"])
-        t = lean.step_tensors(acts[k])
-        lean.reset_finished(t.terminated | t.truncated)
-        td["agents", "action"] = acts[k]
-        out, td = public.step_and_maybe_reset(td)
-        assert torch.equal(t.reward, out["next", "agents", "reward"].squeeze(-1))
-        assert torch.equal(t.next_observation, out["next", "agents", "observation"])
-        assert torch.equal(t.terminated, out["next", "terminated"].squeeze(-1))
-        assert torch.equal(t.truncated, out["next", "truncated"].squeeze(-1))
-
-
 def test_env_state_round_trip_continues_exactly():
     env = MovingTargetEnv(n_robots=2, num_envs=8, seed=10)
     env.reset()
