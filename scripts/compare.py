@@ -32,6 +32,12 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--out", type=Path, default=None, help="output directory")
     parser.add_argument("--title", default="", help="plot title")
+    parser.add_argument(
+        "--labels",
+        nargs="+",
+        default=None,
+        help="run labels to keep, e.g. dcm iql 'vdn[algo.step=per_robot]'",
+    )
     args = parser.parse_args(argv)
 
     summaries = find_summaries(args.paths)
@@ -39,6 +45,9 @@ def main(argv=None) -> int:
         print(f"no summary.json found under {args.paths}", file=sys.stderr)
         return 1
     groups = group_runs(summaries, args.metric, args.final_fraction)
+    if args.labels:
+        keep = set(args.labels)
+        groups = [g for g in groups if g.label in keep]
     if not groups:
         print("no completed runs found", file=sys.stderr)
         return 1
