@@ -60,7 +60,7 @@ def make_plan(quick: bool, seeds: int | None, extra: list[str]) -> Plan:
     """The experiments; ``quick`` shrinks every run so the whole pipeline runs in about a minute."""
     plan = Plan(
         seeds=seeds or (2 if quick else 3),
-        moving_steps=600 if quick else 50_000,
+        moving_steps=600 if quick else 30_000,
         box_steps=600 if quick else 30_000,
     )
     common = ["progress=false", "log_interval=100" if quick else "log_interval=1000"]
