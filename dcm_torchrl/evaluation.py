@@ -14,6 +14,7 @@ import torch
 
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.modules import greedy_random_ties
+from dcm_torchrl.rng import CounterRNG, env_keys
 
 
 class GreedyEvaluator:
@@ -21,12 +22,13 @@ class GreedyEvaluator:
 
     Args:
         env: the evaluation env (its own instance; see :meth:`MultiRobotGridEnv.adopt_layout`).
-        seed: seeds the tie-breaking generator.
+        seed: seeds the tie-breaking streams (run ``r`` of a multi-run env: ``seed + r``).
     """
 
     def __init__(self, env: MultiRobotGridEnv, seed: int):
         self.env = env
-        self.generator = torch.Generator(device=env.device).manual_seed(seed)
+        seeds = [seed + r for r in range(env.n_runs)]
+        self.rng = CounterRNG(env_keys(seeds, env.envs_per_run, device=env.device))
 
     @torch.no_grad()
     def evaluate(self, q_values, steps: int) -> dict[str, float]:
@@ -37,7 +39,8 @@ class GreedyEvaluator:
         sums = torch.zeros(3, device=env.device)  # successes, truncations, length sum of successes
         for _ in range(steps):
             observation, _ = env.observation()
-            t = env.step_tensors(greedy_random_ties(q_values(observation), self.generator))
+            t = env.step_tensors(greedy_random_ties(q_values(observation), self.rng))
+            self.rng.advance()
             length += 1
             sums += torch.stack(
                 (t.terminated.sum(), t.truncated.sum(), (length * t.terminated).sum())

@@ -107,8 +107,9 @@ def test_duplicate_entries_move_towards_the_mean_target():
     )
     # entry (0, 0): mean target 15 -> 0.5 * 15 ; entry (0, 1): 0.5 * 4
     assert table.table[0, 0].tolist() == [7.5, 2.0]
-    assert stats["entries"].item() == pytest.approx(2.0)  # two distinct entries
-    assert stats["dq_sum"].item() == pytest.approx(9.5)
+    share, dq = stats["share"], stats["dq"]  # per sample; share = 1 / count(entry)
+    assert share.sum().item() == pytest.approx(2.0)  # two distinct entries
+    assert (share * dq).sum().item() == pytest.approx(9.5)
 
 
 def _waiting_case(mode):

@@ -20,12 +20,19 @@ __all__ = [
 ]
 
 
-def make_env(env_cfg, *, n_robots: int, num_envs: int, device="cpu", seed: int | None = None):
-    """Builds the environment named by ``env_cfg.name`` from its config dataclass."""
+def make_env(
+    env_cfg, *, n_robots: int, num_envs: int, device="cpu", seed: int | None = None, n_runs=1
+):
+    """Builds the environment named by ``env_cfg.name`` from its config dataclass.
+
+    ``num_envs`` counts all environments: ``n_runs`` runs of ``num_envs / n_runs`` each.
+    """
     from dataclasses import asdict
 
     options = asdict(env_cfg)
     name = options.pop("name")
     if name not in ENVS:
         raise ValueError(f"unknown env {name!r}; choose one of {sorted(ENVS)}")
-    return ENVS[name](n_robots=n_robots, num_envs=num_envs, device=device, seed=seed, **options)
+    return ENVS[name](
+        n_robots=n_robots, num_envs=num_envs, device=device, seed=seed, n_runs=n_runs, **options
+    )

@@ -13,13 +13,17 @@ environments. The trainer therefore calls :meth:`step_tensors` and :meth:`reset_
 which run the very same ``_transition``/``_reset_where`` code as ``_step``/``_reset``; a test
 checks both paths produce identical transitions.
 
-Why the next episode's start is drawn during every step: TorchRL resets only when some
-environment is done, whereas a sync-free trainer resets "where done" every step. Drawing the
-spawn state inside :meth:`_transition` makes the random stream independent of when resets are
-called, so both paths stay bit-identical and no host-device synchronisation is needed.
+Random numbers are counter-based (:mod:`dcm_torchrl.rng`): every draw is a hash of the
+environment's key, the env clock (steps taken by the batch), a stream id and an element index.
+Two consequences. TorchRL resets only when some environment is done, whereas a sync-free trainer
+resets "where done" every step; because a reset's draws depend only on the clock, not on how
+many resets came before, both paths stay bit-identical without pre-drawing anything. And an
+environment's key comes from its run's seed and its index within the run, so **independent
+runs** (``n_runs`` blocks of ``num_envs / n_runs`` environments, run-major) draw exactly what
+each would draw alone.
 
-All state is a dict of tensors with leading dimension ``num_envs`` plus one ``torch.Generator``;
-:meth:`get_env_state` / :meth:`set_env_state` save and restore it exactly.
+All state is a dict of tensors with leading dimension ``num_envs`` plus the RNG's keys and
+clock; :meth:`get_env_state` / :meth:`set_env_state` save and restore it exactly.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from dcm_torchrl.envs import grid
+from dcm_torchrl.rng import CounterRNG, env_keys
 
 State = dict[str, torch.Tensor]
 
@@ -82,6 +87,8 @@ class MultiRobotGridEnv(EnvBase):
     #: Names of the learning phases whose dQ is logged apart (see :meth:`phase_of`).
     phase_names: tuple[str, ...] = ()
     n_actions = grid.N_MOVES
+    #: Stream ids of the env's draws (tasks may add their own above 100).
+    STREAM_SPAWN = 1
 
     def __init__(
         self,
@@ -94,6 +101,7 @@ class MultiRobotGridEnv(EnvBase):
         max_steps: int,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        n_runs: int = 1,
     ):
         if n_robots < 1:
             raise ValueError(f"n_robots must be >= 1, got {n_robots}")
@@ -101,6 +109,8 @@ class MultiRobotGridEnv(EnvBase):
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+        if n_runs < 1 or num_envs % n_runs:
+            raise ValueError(f"num_envs={num_envs} must be a multiple of n_runs={n_runs} >= 1")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.n_robots = n_robots
         self.num_envs = num_envs
@@ -108,17 +118,20 @@ class MultiRobotGridEnv(EnvBase):
         self.width = width
         self.n_states = n_states
         self.max_steps = max_steps
-        self.rng = torch.Generator(device=self.device)
+        self.n_runs = n_runs
+        self.envs_per_run = num_envs // n_runs
+        self.run_seeds = list(range(n_runs))
+        self.rng = CounterRNG(env_keys(self.run_seeds, self.envs_per_run, device=self.device))
         self.move_table = grid.deltas(self.device)
         self._state: State | None = None
-        self._next_spawn: State | None = None
+        self._obs: torch.Tensor | None = None  # [B, n] observation of the current state
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
 
     # ------------------------------------------------------------------ task hooks
     def _spawn(self) -> State:
-        """A fresh start state for every environment (drawn from ``self.rng``).
+        """A fresh start state for every environment (drawn from ``self.rng`` at its clock).
 
         Must contain ``"position"`` ``[B, n, 2]`` and ``"waiting"`` ``[B, n]``; ``"step_count"``
         is added here.
@@ -198,37 +211,58 @@ class MultiRobotGridEnv(EnvBase):
         return state
 
     def _transition(self, action: torch.Tensor) -> Transition:
-        """Advances every environment by one joint step (the single source of truth)."""
+        """Advances every environment by one joint step (the single source of truth).
+
+        The pre-step observation is the one cached when the state was made (no recomputation).
+        """
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset() before stepping")
         state = self._state
-        observation = self._observe(state)
+        observation = self._current_observation()
         next_state, reward, terminated = self._advance(state, action)
+        self.rng.advance()  # the step's draws used the clock before this step
         step_count = state["step_count"] + 1
         next_state["step_count"] = step_count
         truncated = (step_count >= self.max_steps) & ~terminated
-        self._state = next_state
-        # Draw the next episode's start now, whether or not anything resets (see module doc).
-        self._next_spawn = self._fresh_state()
+        next_observation = self._observe(next_state)
+        self._state, self._obs = next_state, next_observation
         return Transition(
             observation=observation,
             waiting=state["waiting"],
             action=action,
             reward=reward,
-            next_observation=self._observe(next_state),
+            next_observation=next_observation,
             next_waiting=next_state["waiting"],
             terminated=terminated,
             truncated=truncated,
             next_position=next_state["position"],
         )
 
+    def _current_observation(self) -> torch.Tensor:
+        if self._obs is None:
+            self._obs = self._observe(self._state)
+        return self._obs
+
     def _reset_where(self, mask: torch.Tensor | None) -> None:
-        """Restarts the environments where ``mask [B]`` is True (all of them when ``None``)."""
+        """Restarts the environments where ``mask [B]`` is True (all of them when ``None``).
+
+        The start states are drawn at the current clock whether or not anything resets, so a
+        partial reset every step (the trainer) and one only when something is done (TorchRL)
+        give the same episodes. A full reset then moves the clock on, so that two full resets in
+        a row start different episodes.
+        """
+        spawn = self._fresh_state()
         if mask is None or self._state is None:
-            self._state = self._fresh_state()
-            return
-        spawn = self._next_spawn if self._next_spawn is not None else self._fresh_state()
-        self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
+            self._state = spawn
+            self.rng.advance()
+        else:
+            self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
+        self._obs = None
+
+    @property
+    def _next_spawn(self) -> State:
+        """The start states a reset now would use (for inspection; drawn on demand)."""
+        return self._fresh_state()
 
     def phase_of(self, observation: torch.Tensor) -> torch.Tensor | None:
         """Phase index of each state ``[*B]`` (into :attr:`phase_names`, -1 for none), or None."""
@@ -251,7 +285,7 @@ class MultiRobotGridEnv(EnvBase):
 
     def observation(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current ``(observation [B, n], waiting [B, n])``."""
-        return self._observe(self._state), self._state["waiting"]
+        return self._current_observation(), self._state["waiting"]
 
     @property
     def state(self) -> State:
@@ -263,7 +297,7 @@ class MultiRobotGridEnv(EnvBase):
         state = self._state
         agents = TensorDict(
             {
-                "observation": self._observe(state),
+                "observation": self._current_observation(),
                 "waiting": state["waiting"],
                 "position": state["position"],
             },
@@ -300,27 +334,39 @@ class MultiRobotGridEnv(EnvBase):
         return out
 
     def _set_seed(self, seed: int | None) -> None:
+        """Run ``r`` gets seed ``seed + r`` (see :meth:`set_run_seeds`)."""
         if seed is None:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.rng.manual_seed(seed)
+        self.set_run_seeds([seed + r for r in range(self.n_runs)])
+
+    def set_run_seeds(self, seeds: list[int]) -> None:
+        """Gives run ``r`` the random streams of a run seeded ``seeds[r]``, restarting the clock.
+
+        Environment ``e`` of run ``r`` then draws exactly what environment ``e`` of a
+        single-run env seeded ``seeds[r]`` draws.
+        """
+        if len(seeds) != self.n_runs:
+            raise ValueError(f"need {self.n_runs} run seeds, got {len(seeds)}")
+        self.run_seeds = [int(s) for s in seeds]
+        self.rng = CounterRNG(env_keys(self.run_seeds, self.envs_per_run, device=self.device))
+
+    def run_view(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B, ...]`` -> ``[R, E, ...]``: environments grouped by run."""
+        return x.view(self.n_runs, self.envs_per_run, *x.shape[1:])
 
     # ------------------------------------------------------------------ checkpointing
     def get_env_state(self) -> dict:
-        """Everything needed to continue exactly: state tensors, pre-drawn spawn, RNG."""
+        """Everything needed to continue exactly: state tensors and the RNG (keys, clock)."""
         return {
             "state": None
             if self._state is None
             else {k: v.clone() for k, v in self._state.items()},
-            "next_spawn": None
-            if self._next_spawn is None
-            else {k: v.clone() for k, v in self._next_spawn.items()},
             "rng": self.rng.get_state(),
         }
 
     def set_env_state(self, saved: dict) -> None:
-        def _to(d):
-            return None if d is None else {k: v.to(self.device) for k, v in d.items()}
-
-        self._state = _to(saved["state"])
-        self._next_spawn = _to(saved["next_spawn"])
+        """Restores :meth:`get_env_state`'s output (a ``"next_spawn"`` entry is ignored)."""
+        state = saved["state"]
+        self._state = None if state is None else {k: v.to(self.device) for k, v in state.items()}
+        self._obs = None
         self.rng.set_state(saved["rng"])

@@ -45,9 +45,10 @@ class BoxPushingEnv(MultiRobotGridEnv):
     The robots move with the box. Truncation after ``max_steps``.
 
     **The box** sits on a free cell (not ``S`` or ``E``, reachable from ``S``, connected to ``E``)
-    drawn once from the env's generator (after ``set_seed``, at the next full reset) and kept
-    across episodes, the same in every environment of the batch so that one set of tables can
-    learn one map; ``redraw_box=True`` draws a new cell for every episode of every environment.
+    drawn once from the env's random stream (after ``set_seed``, at the next full reset) and kept
+    across episodes, the same in every environment of a run so that one set of tables can
+    learn one map (each of ``n_runs`` independent runs draws its own, from the key of its first
+    environment); ``redraw_box=True`` draws a new cell for every episode of every environment.
 
     **States** (``S = 2 H W + 1``): a searching robot's own cell ``c`` in ``[0, H W)``; during the
     push, ``H W + box cell``; a waiting robot, the single waiting state ``2 H W``.
@@ -63,6 +64,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
     """
 
     success_name = "tasks"
+    STREAM_BOX = 101
     phase_names = ("search", "push")
 
     def __init__(
@@ -81,6 +83,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         redraw_box: bool = False,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        n_runs: int = 1,
     ):
         self.map = parse_layout(layout)
         H, W = self.map.height, self.map.width
@@ -95,7 +98,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         self.exit_reward = float(exit_reward)
         self.redraw_box = bool(redraw_box)
         self._draw_home = True
-        self._fixed_home: int | None = None  # set by adopt_layout
+        self._fixed_home: torch.Tensor | None = None  # [R] box cell per run, set by adopt_layout
         super().__init__(
             n_robots=n_robots,
             num_envs=num_envs,
@@ -105,6 +108,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
             max_steps=max_steps,
             device=device,
             seed=seed,
+            n_runs=n_runs,
         )
         self.walls = self.map.walls.to(self.device)  # [H * W]
         self.candidates = box_candidates(self.map).to(self.device)  # [K] cells the box may use
@@ -132,21 +136,25 @@ class BoxPushingEnv(MultiRobotGridEnv):
         super()._set_seed(seed)
         self._draw_home = True  # a new seed draws a new box cell at the next full reset
 
-    def _draw_box_cells(self, count: int) -> torch.Tensor:
-        pick = torch.randint(
-            0, self.candidates.numel(), (count,), generator=self.rng, device=self.device
-        )
-        return self.candidates[pick]  # [count] flat cells
+    def _draw_box_cells(self) -> torch.Tensor:
+        """A box cell per environment ``[B]`` from its own stream."""
+        pick = self.rng.randint(self.candidates.numel(), (), self.STREAM_BOX)  # [B]
+        return self.candidates[pick]  # [B] flat cells
+
+    def _per_run(self, home: torch.Tensor) -> torch.Tensor:
+        """``[R]`` -> ``[B]``: each run's value for all of its environments."""
+        return home.repeat_interleave(self.envs_per_run)
 
     def _spawn(self) -> State:
         B, n, dev = self.num_envs, self.n_robots, self.device
         if self.redraw_box:
-            home = self._draw_box_cells(B)  # [B]
+            home = self._draw_box_cells()  # [B]
         elif self._fixed_home is not None and (self._draw_home or self._state is None):
-            home = torch.full((B,), self._fixed_home, dtype=torch.int64, device=dev)
+            home = self._per_run(self._fixed_home)
             self._draw_home = False
         elif self._draw_home or self._state is None:
-            home = self._draw_box_cells(1).expand(B).clone()  # one box for the whole batch
+            # One box per run: the draw of the run's first environment.
+            home = self._per_run(self.run_view(self._draw_box_cells())[:, 0])
             self._draw_home = False
         else:
             home = self._state["box_home"]
@@ -218,32 +226,34 @@ class BoxPushingEnv(MultiRobotGridEnv):
     def adopt_layout(self, other: MultiRobotGridEnv) -> None:
         if self.redraw_box:
             return  # every episode draws its own box anyway
-        self._fixed_home = other.box_home()
+        if other.n_runs != self.n_runs:
+            raise ValueError(f"adopt_layout: {other.n_runs} runs, this env has {self.n_runs}")
+        self._fixed_home = other.run_view(other.state["box_home"])[:, 0].clone()  # [R]
         self._draw_home = True
         if self._state is not None:
             self._reset_where(None)
 
-    def box_home(self) -> int:
-        """The box's cell (flat index) of environment 0."""
+    def box_home(self, run: int = 0) -> int:
+        """The box's cell (flat index) of run ``run`` (its first environment)."""
         if self._state is None:
             raise RuntimeError("call reset() first: the box is drawn at the first reset")
-        return int(self._state["box_home"][0])
+        return int(self._state["box_home"][run * self.envs_per_run])
 
-    def shortest_steps(self) -> int:
-        """BFS optimum for environment 0: walk from S to the box, then push the box to E."""
-        home = self.box_home()
+    def shortest_steps(self, run: int = 0) -> int:
+        """BFS optimum for a run's box: walk from S to the box, then push the box to E."""
+        home = self.box_home(run)
         walk = grid.bfs_distances(self.map.walls, self.height, self.width, self.map.start)[home]
         push = grid.bfs_distances(self.map.walls, self.height, self.width, self.map.exit)[home]
         return int(walk + push)
 
-    def reference_values(self) -> torch.Tensor:
-        """The BFS policy as a fixed Q table ``[S, A]`` (for the box of environment 0).
+    def reference_values(self, run: int = 0) -> torch.Tensor:
+        """The BFS policy as a fixed Q table ``[S, A]`` (for the box of run ``run``).
 
         Exactly one action per state scores 1: the first move that shortens the robot's walk to
         the box (search states) or the box's way to the exit (push states). A single best action
         means every robot pushes the same way.
         """
-        home = self.box_home()
+        home = self.box_home(run)
         cells = grid.cell_position(torch.arange(self.n_cells), self.width)  # [C, 2]
         values = torch.zeros(self.n_states, self.n_actions)
         for part, goal in ((0, home), (1, self.map.exit)):

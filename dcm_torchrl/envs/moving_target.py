@@ -51,6 +51,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
     """
 
     success_name = "captures"
+    STREAM_TARGET_MOVE = 101
 
     def __init__(
         self,
@@ -66,6 +67,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
         target_moves: bool = True,
         device: torch.device | str = "cpu",
         seed: int | None = None,
+        n_runs: int = 1,
     ):
         if grid_size < 2:
             raise ValueError(f"grid_size must be >= 2, got {grid_size}")
@@ -91,6 +93,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
             max_steps=max_steps,
             device=device,
             seed=seed,
+            n_runs=n_runs,
         )
 
     # ------------------------------------------------------------------ hooks
@@ -107,8 +110,10 @@ class MovingTargetEnv(MultiRobotGridEnv):
 
     def _spawn(self) -> State:
         B, n, C, dev = self.num_envs, self.n_robots, self.grid_size**2, self.device
-        target = torch.randint(0, C, (B,), generator=self.rng, device=dev)  # [B]
-        robots = torch.randint(0, C - 1, (B, n), generator=self.rng, device=dev)  # [B, n]
+        # One draw per env: element 0 places the target, elements 1..n the robots.
+        bits = self.rng.bits((n + 1,), self.STREAM_SPAWN)  # [B, n + 1]
+        target = (bits[:, 0] * C) >> 32  # [B] uniform over the cells
+        robots = (bits[:, 1:] * (C - 1)) >> 32  # [B, n] uniform over the other cells
         robots = robots + (robots >= target.unsqueeze(-1)).long()  # skip the target's cell
         return {
             "position": grid.cell_position(robots, self.grid_size),  # [B, n, 2]
@@ -132,10 +137,8 @@ class MovingTargetEnv(MultiRobotGridEnv):
 
         # 3. an unheld target moves; searching robots on its new cell grab it.
         free = ~holding.any(-1)  # [B]
-        target_move = torch.randint(
-            0, grid.N_MOVES + 1, free.shape, generator=self.rng, device=self.device
-        )
         if self.target_moves:
+            target_move = self.rng.randint(grid.N_MOVES + 1, (), self.STREAM_TARGET_MOVE)  # [B]
             moved_target, _ = grid.move(target, target_move, self.move_table, G, G)
             target = torch.where(free.unsqueeze(-1), moved_target, target)
             caught = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
@@ -146,7 +149,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
         terminated = holding.all(-1)  # [B] capture
         return {"position": position, "target": target, "waiting": holding}, reward, terminated
 
-    def reference_values(self) -> torch.Tensor:
+    def reference_values(self, run: int = 0) -> torch.Tensor:
         """A hand-coded chaser as a fixed Q table ``[S, A]``: 1 for good moves, 0 otherwise.
 
         A good move closes the gap along the axis where the target is farther away (both axes

@@ -2,8 +2,15 @@
 
 Both are TensorDict modules reading ``("agents", "action_value")`` ``[*B, n, A]`` and writing
 ``("agents", "action")`` ``[*B, n]``. Under TorchRL's ``set_exploration_type(DETERMINISTIC)``
-(or MODE/MEAN) they act greedily, as evaluation expects. Each owns a ``torch.Generator`` so a
-run's actions are reproducible and the generator state can be checkpointed.
+(or MODE/MEAN) they act greedily, as evaluation expects.
+
+Random numbers are counter-based (:mod:`dcm_torchrl.rng`): row ``b`` of the leading batch dim
+(an environment) has its own key, derived from its run's seed and its index within the run, so
+a run's actions are the same alone or inside a batch of runs, and the state (a counter) is
+trivially checkpointed. The sampling functions also accept a ``torch.Generator``.
+
+Each selector draws **one uniform per robot** and inverts the cumulative distribution, instead
+of one Gumbel variate per action: a quarter of the random bits, and no logarithms.
 """
 
 from __future__ import annotations
@@ -15,38 +22,87 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from dcm_torchrl.rng import CounterRNG, env_keys
+
+Random = CounterRNG | torch.Generator
+
+
+def _uniform(shape, generator: Random, device, stream: int = 0) -> torch.Tensor:
+    """Uniform floats ``shape`` in ``(0, 1)``; a :class:`CounterRNG` keys the leading dim."""
+    if isinstance(generator, torch.Generator):
+        return torch.rand(shape, generator=generator, device=device).clamp_min(1e-12)
+    return generator.uniform(shape[1:], stream)  # [K, *rest], K = shape[0]
+
+
+def _pick(weights: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Index ``i`` with ``cumsum(w)[i-1] <= u * sum(w) < cumsum(w)[i]`` along the last dim.
+
+    ``weights [*B, A]`` non-negative, ``u [*B]`` in ``(0, 1)``: a draw with probability
+    ``w_i / sum(w)``; the clamp guards against ``u * sum`` rounding past the last cumsum.
+    """
+    cum = weights.cumsum(-1)  # [*B, A]
+    index = (cum <= (u * cum[..., -1]).unsqueeze(-1)).sum(-1)  # [*B]
+    return index.clamp_max(weights.shape[-1] - 1)
+
+
+def _rows(q: torch.Tensor) -> torch.Tensor:
+    """``q`` with at least one leading dim (the keyed one)."""
+    return q.unsqueeze(0) if q.ndim == 1 else q
+
+
+def _per_row(x, q: torch.Tensor):
+    """A scalar, or a ``[K]`` per-row (per-environment) value broadcast to ``q [K, ..., A]``."""
+    if isinstance(x, torch.Tensor) and x.ndim == 1:
+        return x.view(-1, *([1] * (q.ndim - 1)))
+    return x
+
 
 def boltzmann_sample(
-    q: torch.Tensor, temperature: float | torch.Tensor, generator: torch.Generator
+    q: torch.Tensor, temperature: float | torch.Tensor, generator: Random, stream: int = 0
 ) -> torch.Tensor:
-    """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim with the Gumbel-max trick.
+    """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim.
 
-    ``argmax(Q / T + G)`` with ``G`` standard Gumbel noise has exactly the softmax distribution
-    and never exponentiates: Q values in the hundreds (``exp(180)`` overflows float32) are fine.
+    The softmax subtracts the maximum before exponentiating, so Q values in the hundreds
+    (``exp(180)`` overflows float32) are fine. ``temperature`` may be ``[K]`` (one per row).
     """
-    u = torch.rand(q.shape, generator=generator, device=q.device, dtype=q.dtype)
-    gumbel = -torch.log(-torch.log(u.clamp_min(torch.finfo(q.dtype).tiny)))
-    return (q / temperature + gumbel).argmax(-1)
+    rows = _rows(q)
+    p = torch.softmax(rows / _per_row(temperature, rows), -1)  # [*B, A]
+    u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
+    return _pick(p, u).view(q.shape[:-1])
 
 
-def greedy_random_ties(q: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+def greedy_random_ties(q: torch.Tensor, generator: Random, stream: int = 0) -> torch.Tensor:
     """``argmax`` along the last dim, choosing uniformly among tied maxima.
 
     Plain ``argmax`` returns the first maximum: with a zero-initialised table every robot would
     then always pick action 0, which is no way to explore (or to evaluate an untrained state).
     """
-    best = q == q.max(-1, keepdim=True).values  # [*B, A]
-    noise = torch.rand(q.shape, generator=generator, device=q.device)
-    return (best * (1.0 + noise)).argmax(-1)
+    rows = _rows(q)
+    best = (rows == rows.amax(-1, keepdim=True)).to(rows.dtype)  # [*B, A]
+    u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
+    return _pick(best, u).view(q.shape[:-1])
 
 
 def epsilon_greedy_sample(
-    q: torch.Tensor, epsilon: float | torch.Tensor, generator: torch.Generator
+    q: torch.Tensor, epsilon: float | torch.Tensor, generator: Random
 ) -> torch.Tensor:
-    """Greedy action (random tie-breaking), replaced by a uniform one with probability epsilon."""
-    explore = torch.rand(q.shape[:-1], generator=generator, device=q.device) < epsilon
-    uniform = torch.randint(0, q.shape[-1], q.shape[:-1], generator=generator, device=q.device)
-    return torch.where(explore, uniform, greedy_random_ties(q, generator))
+    """Greedy action (random tie-breaking), replaced by a uniform one with probability epsilon.
+
+    One uniform ``u`` per robot decides both: ``u < epsilon`` explores, and then ``u / epsilon``
+    is itself uniform and picks the action.
+    """
+    rows = _rows(q)
+    u = _uniform(rows.shape[:-1], generator, q.device, stream=1)  # [*B]
+    A = rows.shape[-1]
+    if isinstance(epsilon, torch.Tensor):
+        eps = _per_row(epsilon, u)
+        scale = A / eps.clamp_min(1e-30)
+    else:
+        eps, scale = float(epsilon), A / max(float(epsilon), 1e-30)
+    explore = u < eps
+    uniform = (u * scale).long().clamp_max(A - 1)  # u / eps is uniform where u < eps
+    greedy = greedy_random_ties(rows, generator)
+    return torch.where(explore, uniform, greedy).view(q.shape[:-1])
 
 
 @dataclass(frozen=True)
@@ -88,7 +144,13 @@ def _acting_greedily() -> bool:
 
 
 class _ActionSelector(TensorDictModuleBase):
-    """Shared plumbing: keys, generator, greedy switch. Subclasses define :meth:`sample`."""
+    """Shared plumbing: keys, random streams, greedy switch. Subclasses define :meth:`sample`.
+
+    Args:
+        seed: the seed of a single run; or
+        seeds: one seed per independent run; the leading batch dim of ``q`` is then
+            ``len(seeds)`` blocks of environments (run-major), each keyed from its run's seed.
+    """
 
     def __init__(
         self,
@@ -96,13 +158,31 @@ class _ActionSelector(TensorDictModuleBase):
         action_key=("agents", "action"),
         seed: int | None = None,
         device: torch.device | str = "cpu",
+        seeds: list[int] | None = None,
     ):
         super().__init__()
         self.in_keys = [action_value_key]
         self.out_keys = [action_key]
-        self.generator = torch.Generator(device=device)
-        if seed is not None:
-            self.generator.manual_seed(seed)
+        if seeds is None:
+            seeds = [0 if seed is None else int(seed)]
+        self.seeds = [int(s) for s in seeds]
+        self.device = torch.device(device)
+        self.rng = CounterRNG(torch.zeros(0, dtype=torch.int64, device=self.device))
+
+    def generator_for(self, rows: int) -> CounterRNG:
+        """The stream for a batch of ``rows`` environments (keys made when the size changes)."""
+        if self.rng.keys.numel() != rows:
+            runs = len(self.seeds)
+            if rows % runs:
+                raise ValueError(f"batch of {rows} rows does not split into {runs} runs")
+            self.rng.keys = env_keys(self.seeds, rows // runs, device=self.device)
+        return self.rng
+
+    def _draw(self, q: torch.Tensor, fn) -> torch.Tensor:
+        rng = self.generator_for(_rows(q).shape[0])
+        action = fn(rng)
+        rng.advance()
+        return action
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -117,6 +197,12 @@ class _ActionSelector(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.select(tensordict.get(self.in_keys[0])))
         return tensordict
+
+    def get_state(self) -> dict:
+        return {"counter": self.rng.counter}
+
+    def set_state(self, state: dict) -> None:
+        self.rng.counter = int(state["counter"])
 
 
 class BoltzmannPolicy(_ActionSelector):
@@ -138,7 +224,7 @@ class BoltzmannPolicy(_ActionSelector):
             self.temperature = self.schedule(step)
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return boltzmann_sample(q, self.temperature, self.generator)
+        return self._draw(q, lambda rng: boltzmann_sample(q, self.temperature, rng))
 
 
 class EpsilonGreedyPolicy(_ActionSelector):
@@ -156,4 +242,4 @@ class EpsilonGreedyPolicy(_ActionSelector):
             self.epsilon = self.schedule(step)
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return epsilon_greedy_sample(q, self.epsilon, self.generator)
+        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self.epsilon, rng))

@@ -10,7 +10,9 @@ duplicates.
 
 Implementation: each sample adds ``alpha * delta / count(entry)`` with ``index_add_`` into the
 flat table, so the cost is O(B n) per step, never O(table), and nothing synchronises with the
-host.
+host. With independent runs (a ``[R, n, S, A]`` table) the flat index includes the run's offset,
+so duplicates are counted, and averaged, within a run only: each run is exactly the learner it
+would be alone.
 
 **Hysteresis** (Matignon et al., 2007; the paper's reference [11]): with ``beta`` set, an entry
 whose mean TD error is negative moves with the smaller rate ``beta`` instead of ``alpha``, so a
@@ -47,32 +49,34 @@ class TabularQUpdate:
         self.table = table
         self.alpha = float(alpha)
         self.beta = None if beta is None else float(beta)
-        n, S, A = table.table.shape
-        self._counts = torch.zeros(n * S * A, device=table.table.device)  # scratch, kept at 0
+        size = table.table.numel()
+        self._counts = torch.zeros(size, device=table.table.device)  # scratch, kept at 0
         self._sums = torch.zeros_like(self._counts) if beta is not None else None  # scratch
-        self._base = torch.arange(n, device=table.table.device) * S  # [n] row offset per robot
 
     def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Index of ``(robot, s, a)`` in the flattened table, ``[B, n]``."""
-        return (self._base + observation) * self.table.n_actions + action
+        """Index of ``(run, robot, s, a)`` in the flattened table, ``[B, n]``."""
+        return self.table.rows(observation) * self.table.n_actions + action
 
     @torch.no_grad()
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         """Updates the table from one batched transition.
 
+        Only the taken entries ``Q_i(s_i, a_i)`` are read for the current states (one gather of
+        ``B n`` values, not a ``[B, n, A]`` lookup).
+
         Returns, per sample, as tensors (no sync): ``dq [B, n]``, the change of the sample's
         entry, and ``share [B, n]``, ``1 / (samples that hit the entry)`` (0 where the robot was
         not updated), so that ``sum(share * x)`` sums ``x`` over distinct updated entries.
         """
-        table = self.table.table.data  # [n, S, A]
-        flat_table = table.view(-1)
-        q = self.table(t.observation)  # [B, n, A]
-        q_taken = q.gather(-1, t.action.unsqueeze(-1)).squeeze(-1)  # [B, n]
-        next_q = self.table(t.next_observation)  # [B, n, A]
+        flat_table = self.table.table.data.view(-1)  # [R * n * S * A]
+        rows = self.table.rows(t.observation)  # [B, n]
+        index = rows * self.table.n_actions + t.action  # [B, n]
+        q_taken = flat_table[index]  # [B, n]
+        next_q = self.table(t.next_observation).detach()  # [B, n, A]
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
-        index = self.flat_index(t.observation, t.action).reshape(-1)  # [B*n]
+        index = index.reshape(-1)  # [B*n]
         weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
 
         flat_delta = delta.reshape(-1)  # [B*n]

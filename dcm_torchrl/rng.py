@@ -1,0 +1,128 @@
+"""Counter-based random numbers: a draw is a pure function of (key, counter, stream, element).
+
+Why not ``torch.Generator``: a generator is one sequential stream, so what environment ``b``
+draws depends on how many environments share it. Independent runs batched side by side must draw
+exactly what they would draw alone, so every environment here owns a 32-bit **key** (derived from
+its run's seed and its index within the run, never from its position in the batch), and a draw
+hashes ``(key, counter, stream, element)`` with a small integer mix. The state is just tensors and
+ints (keys, a counter), which makes it trivial to checkpoint and to move between devices.
+
+The mix is ``lowbias32`` (Chris Wellons' hash prospector; bias ~0.17), done in int64 tensors and
+masked to 32 bits after every multiply, so that wrap-around keeps the low 32 bits exact on every
+device and backend. Uniform floats take the top 24 bits; integers in ``[0, k)`` use
+``(u * k) >> 32`` (Lemire's multiply-shift, bias < k / 2**32).
+"""
+
+from __future__ import annotations
+
+import torch
+
+MASK32 = 0xFFFFFFFF
+_GOLDEN = 0x9E3779B9  # 2**32 / phi, odd: spreads consecutive element indices
+_M1, _M2 = 0x7FEB352D, 0x846CA68B  # lowbias32 multipliers
+
+
+def mix32(x: torch.Tensor) -> torch.Tensor:
+    """``lowbias32`` on int64 tensors holding 32-bit values; returns values in ``[0, 2**32)``."""
+    x = x & MASK32
+    x = x ^ (x >> 16)
+    x = (x * _M1) & MASK32
+    x = x ^ (x >> 15)
+    x = (x * _M2) & MASK32
+    return x ^ (x >> 16)
+
+
+def mix32_int(x: int) -> int:
+    """:func:`mix32` on a Python int (for scalars: seeds, counters, stream ids)."""
+    x &= MASK32
+    x ^= x >> 16
+    x = (x * _M1) & MASK32
+    x ^= x >> 15
+    x = (x * _M2) & MASK32
+    return x ^ (x >> 16)
+
+
+def seed_key(seed: int) -> int:
+    """A 32-bit key from an arbitrary Python int seed (all its bits count)."""
+    key, seed = 0, int(seed)
+    sign = seed < 0
+    seed = abs(seed)
+    while True:
+        key = mix32_int(key ^ (seed & MASK32) ^ (0x5BD1E995 if sign else 0))
+        seed >>= 32
+        if seed == 0:
+            return key
+
+
+def env_keys(
+    seeds: list[int], per_run: int, offset: int = 0, device: torch.device | str = "cpu"
+) -> torch.Tensor:
+    """Keys ``[R * per_run]`` for ``per_run`` environments of each run seed, run-major.
+
+    Environment ``e`` of the run with seed ``s`` gets ``mix(mix(s + offset) + e)``: the same key
+    wherever that run sits in a batch.
+    """
+    run = torch.tensor([seed_key(s + offset) for s in seeds], dtype=torch.int64, device=device)
+    index = torch.arange(per_run, dtype=torch.int64, device=device)
+    return mix32(mix32(run.unsqueeze(-1) + index * _GOLDEN)).reshape(-1)  # [R * per_run]
+
+
+class CounterRNG:
+    """Counter-based random streams for ``K`` keys (environments), as plain tensors.
+
+    ``bits(shape, stream)`` returns ``[K, *shape]`` 32-bit values for the current :attr:`counter`
+    and advances nothing; :meth:`advance` moves every key's counter on by one. Callers that draw
+    several things per step give each its own ``stream`` id, so nothing is reused.
+
+    Args:
+        keys: ``[K]`` int64 in ``[0, 2**32)`` (see :func:`env_keys`).
+        counter: the starting counter (a Python int; all keys share it because a batch of
+            environments steps in lockstep).
+    """
+
+    def __init__(self, keys: torch.Tensor, counter: int = 0):
+        self.keys = keys  # [K]
+        self.counter = int(counter)
+
+    @classmethod
+    def from_seeds(cls, seeds: list[int], per_run: int, offset: int = 0, device="cpu"):
+        return cls(env_keys(seeds, per_run, offset, device))
+
+    @property
+    def device(self) -> torch.device:
+        return self.keys.device
+
+    def advance(self, steps: int = 1) -> None:
+        self.counter += steps
+
+    def _base(self, stream: int, counter: int | None) -> torch.Tensor:
+        """Per-key hash of (key, counter, stream), ``[K, 1]``."""
+        c = self.counter if counter is None else int(counter)
+        salt = mix32_int(mix32_int(c & MASK32) + (c >> 32) + stream * _GOLDEN)
+        return mix32(self.keys ^ salt).unsqueeze(-1)  # [K, 1]
+
+    def bits(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
+        """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``."""
+        shape = tuple(shape)
+        size = 1
+        for s in shape:
+            size *= s
+        element = torch.arange(size, dtype=torch.int64, device=self.device) * _GOLDEN  # [E]
+        return mix32(self._base(stream, counter) + element).view(-1, *shape)  # [K, *shape]
+
+    def uniform(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
+        """Floats in the open interval ``(0, 1)``, ``[K, *shape]`` float32."""
+        top = (self.bits(shape, stream, counter) >> 8).to(torch.float32)  # 24 bits
+        return (top + 0.5) * (1.0 / (1 << 24))
+
+    def randint(self, high, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
+        """Integers in ``[0, high)``, ``[K, *shape]`` int64 (``high``: int or broadcastable)."""
+        return (self.bits(shape, stream, counter) * high) >> 32
+
+    # ------------------------------------------------------------------ checkpointing
+    def get_state(self) -> dict:
+        return {"keys": self.keys.clone(), "counter": self.counter}
+
+    def set_state(self, state: dict) -> None:
+        self.keys = state["keys"].to(self.device)
+        self.counter = int(state["counter"])
