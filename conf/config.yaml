@@ -13,6 +13,8 @@ defaults:
 robots: 8
 seed: 0
 num_envs: 16
+runs: 1
+log_runs: separate
 total_steps: 20000
 device: cpu
 log_interval: 500
@@ -34,4 +36,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, robots, algo, seed, progress, log_interval, exists, device, eval_interval, eval_steps, eval_envs]
+        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, log_interval, exists, device, eval_interval, eval_steps, eval_envs]

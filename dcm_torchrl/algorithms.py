@@ -2,7 +2,8 @@
 
 The algorithms differ only in the formula of their TD error (the loss module and its
 correlation matrix); the table, the batched update and action selection are shared. Registry:
-``ALGORITHMS[name](algo_config, env, seed) -> Learner``.
+``ALGORITHMS[name](algo_config, env, seed) -> Learner``, where ``seed`` is one int, or one per
+independent run of ``env`` (``env.n_runs``; the learner then holds ``[R, n, S, A]`` tables).
 
 ``reference`` is no learner but the env's hand-coded policy (the chaser of the moving target, the
 BFS policy of box pushing), expressed as a fixed Q table ``env.reference_values()``, so that it
@@ -51,13 +52,26 @@ class Learner:
     policy: BoltzmannPolicy | EpsilonGreedyPolicy
 
 
-def make_policy(cfg: TabularQConfig, seed: int, device) -> BoltzmannPolicy | EpsilonGreedyPolicy:
+def _seeds(seed: int | list[int]) -> list[int]:
+    return [int(seed)] if isinstance(seed, int) else [int(s) for s in seed]
+
+
+def _table(env: MultiRobotGridEnv, init: float = 0.0) -> QTable:
+    """One shared ``[n, S, A]`` table, or ``[R, n, S, A]`` for a multi-run env."""
+    runs = env.n_runs if env.n_runs > 1 else None
+    return QTable(env.n_robots, env.n_states, env.n_actions, init=init, n_runs=runs).to(env.device)
+
+
+def make_policy(
+    cfg: TabularQConfig, seed: int | list[int], device
+) -> BoltzmannPolicy | EpsilonGreedyPolicy:
     """The exploration policy of a config: Boltzmann or epsilon-greedy, constant or annealed."""
+    seeds = _seeds(seed)
     if cfg.exploration == "boltzmann":
         schedule = Schedule(cfg.temperature, cfg.temperature_final, cfg.anneal_steps, "geometric")
-        return BoltzmannPolicy(cfg.temperature, schedule=schedule, seed=seed, device=device)
+        return BoltzmannPolicy(cfg.temperature, schedule=schedule, seeds=seeds, device=device)
     schedule = Schedule(cfg.epsilon, cfg.epsilon_final, cfg.anneal_steps, "linear")
-    return EpsilonGreedyPolicy(cfg.epsilon, schedule=schedule, seed=seed, device=device)
+    return EpsilonGreedyPolicy(cfg.epsilon, schedule=schedule, seeds=seeds, device=device)
 
 
 def _tabular_learner(
@@ -71,7 +85,7 @@ def _tabular_learner(
     beta: float | None = None,
 ) -> Learner:
     """The shared mechanism: a table, a TD formula (``loss_class``), the exact step, Boltzmann."""
-    q_table = QTable(env.n_robots, env.n_states, env.n_actions, init=cfg.init_q).to(env.device)
+    q_table = _table(env, init=cfg.init_q)
     loss = loss_class(
         q_table,
         *loss_args,
@@ -113,10 +127,12 @@ def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed: int) -> 
     if not hasattr(env, "reference_values"):
         raise ValueError(f"algo=reference: {type(env).__name__} has no hand-coded reference policy")
     env.reset()  # the reference may depend on the episode layout (the box's cell)
-    q_table = QTable(env.n_robots, env.n_states, env.n_actions).to(env.device)
-    q_table.table.data.copy_(env.reference_values().expand_as(q_table.table))
+    q_table = _table(env)
+    runs = q_table.run_tables()  # [R, n, S, A]
+    for r in range(env.n_runs):  # once, at build time: each run's own layout
+        runs.data[r].copy_(env.reference_values(run=r).expand_as(runs[r]))
     # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
-    policy = BoltzmannPolicy(1e-3, seed=seed, device=env.device)
+    policy = BoltzmannPolicy(1e-3, seeds=_seeds(seed), device=env.device)
     return Learner(q_table=q_table, loss=None, update=NoUpdate(), policy=policy)
 
 
@@ -129,7 +145,7 @@ ALGORITHMS = {
 }
 
 
-def build_learner(cfg, env: MultiRobotGridEnv, seed: int) -> Learner:
+def build_learner(cfg, env: MultiRobotGridEnv, seed: int | list[int]) -> Learner:
     if cfg.name not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {cfg.name!r}; choose one of {sorted(ALGORITHMS)}")
     return ALGORITHMS[cfg.name](cfg, env, seed)

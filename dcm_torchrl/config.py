@@ -197,8 +197,10 @@ class TrainConfig:
     env: Any = MISSING
     algo: Any = MISSING
     robots: int = 8  # number of robots n (the paper uses 2, 4, 8)
-    seed: int = 0  # seeds the environments and action selection
-    num_envs: int = 16  # environments in lockstep feeding one shared set of Q tables
+    seed: int = 0  # seeds the environments and action selection (run r of `runs`: seed + r)
+    num_envs: int = 16  # environments in lockstep feeding one shared set of Q tables (per run)
+    runs: int = 1  # independent runs in one process, seeds seed, seed+1, ...; each its own tables
+    log_runs: str = "separate"  # runs > 1: separate (one run dir per seed) | aggregate (mean/std)
     total_steps: int = 20_000  # joint steps per environment
     device: str = "cpu"  # torch device: cpu, cuda, cuda:1, ...
     log_interval: int = 500  # steps per environment between TensorBoard points
@@ -208,9 +210,16 @@ class TrainConfig:
     progress: bool = True  # show a progress bar
     exists: str = "overwrite"  # an existing run directory: overwrite | error
 
+    @property
+    def run_seeds(self) -> list[int]:
+        """The seed of each independent run: ``seed, seed + 1, ...``."""
+        return [self.seed + r for r in range(self.runs)]
+
     def __post_init__(self):
         _check(self.robots >= 1, f"robots={self.robots} is not allowed; it must be >= 1")
         _check(self.num_envs >= 1, f"num_envs={self.num_envs} is not allowed; it must be >= 1")
+        _check(self.runs >= 1, f"runs={self.runs} is not allowed; it must be >= 1")
+        _check_choice("log_runs", self.log_runs, ("separate", "aggregate"))
         _check(
             self.total_steps >= 1, f"total_steps={self.total_steps} is not allowed; it must be >= 1"
         )

@@ -31,31 +31,38 @@ class GreedyEvaluator:
         self.rng = CounterRNG(env_keys(seeds, env.envs_per_run, device=env.device))
 
     @torch.no_grad()
-    def evaluate(self, q_values, steps: int) -> dict[str, float]:
-        """``q_values``: a callable ``[B, n] states -> [B, n, A]`` (a QTable, or a fixed table)."""
+    def evaluate(self, q_values, steps: int) -> list[dict[str, float]]:
+        """Results per run of the env (one dict for a single-run env, in a list).
+
+        ``q_values``: a callable ``[B, n] states -> [B, n, A]`` (a QTable, or a fixed table).
+        """
         env = self.env
         env.reset()
         length = torch.zeros(env.num_envs, device=env.device)  # [B]
-        sums = torch.zeros(3, device=env.device)  # successes, truncations, length sum of successes
+        # per env: successes, truncations, length sum of successes
+        sums = torch.zeros(env.num_envs, 3, device=env.device)  # [B, 3]
         for _ in range(steps):
             observation, _ = env.observation()
             t = env.step_tensors(greedy_random_ties(q_values(observation), self.rng))
             self.rng.advance()
             length += 1
-            sums += torch.stack(
-                (t.terminated.sum(), t.truncated.sum(), (length * t.terminated).sum())
-            ).to(sums.dtype)
+            sums += torch.stack((t.terminated, t.truncated, length * t.terminated), -1)
             length *= ~(t.terminated | t.truncated)
             env.reset_finished(t.terminated | t.truncated)
-        successes, truncations, length_sum = sums.tolist()
-        out = {
-            f"{env.success_name}_per_1000_steps": 1000.0 * successes / (steps * env.num_envs),
-            "episodes_finished": successes,
-            "episodes_truncated": truncations,
-        }
-        if successes > 0:
-            out["steps_to_finish"] = length_sum / successes
-        return out
+        per_run = env.run_view(sums.double()).sum(1).tolist()  # [R][3]
+        results = []
+        for successes, truncations, length_sum in per_run:
+            out = {
+                f"{env.success_name}_per_1000_steps": 1000.0
+                * successes
+                / (steps * env.envs_per_run),
+                "episodes_finished": successes,
+                "episodes_truncated": truncations,
+            }
+            if successes > 0:
+                out["steps_to_finish"] = length_sum / successes
+            results.append(out)
+        return results
 
 
 def table_lookup(values: torch.Tensor):

@@ -12,17 +12,23 @@ from dcm_torchrl.envs.base import Transition
 
 
 class TrainingMetrics:
-    """Episode statistics and dQ of the updates over a window of joint steps.
+    """Episode statistics and dQ of the updates over a window of joint steps, per run.
 
-    Window values (see :meth:`pop_window`):
+    Window values (see :meth:`pop_window`, one dict per independent run):
 
     - ``<success>_per_1000_steps``: terminations (captures / tasks finished) per 1000 steps of
-      one environment, i.e. ``successes / (B * steps) * 1000`` (paper Fig. 4 / Fig. 7).
+      one environment, i.e. ``successes / (E * steps) * 1000`` (paper Fig. 4 / Fig. 7), with
+      ``E`` the run's environments.
     - ``episode_return``: undiscounted return of the episodes that ended, averaged over robots.
     - ``episode_length``: their length in steps; ``episodes``: how many ended.
     - ``dq_mean`` / ``dq_abs_mean``: mean signed / absolute change of the updated Q entries
       (paper Fig. 2-3), overall and per robot, and split by the env's phases when it has them
       (``search/dq_mean``, ``push/robot_0/dq_abs_mean``, ... for box pushing).
+
+    Why per-environment accumulators: a step only adds its values elementwise (a handful of
+    fused-friendly ops, no reductions, no sync); the sums over environments and runs happen once
+    per window in :meth:`pop_window`. Elementwise accumulation also makes a run's numbers
+    independent of the other runs in the batch.
     """
 
     def __init__(
@@ -32,17 +38,20 @@ class TrainingMetrics:
         success_name: str,
         device: torch.device,
         phase_names: tuple[str, ...] = (),
+        n_runs: int = 1,
     ):
         self.success_name = success_name
         self.n_agents = n_agents
+        self.n_runs = n_runs
         self.phase_names = tuple(phase_names)
         self._groups = torch.arange(len(self.phase_names), device=device)  # [P]
         self._return = torch.zeros(num_envs, n_agents, device=device)  # [B, n] running returns
         self._length = torch.zeros(num_envs, device=device)  # [B] running lengths
-        # successes, episodes, return sum, length sum
-        self._episode_sums = torch.zeros(4, device=device)
-        # dq_sum, dq_abs_sum, entries per (group, robot); group 0 is "all", then one per phase
-        self._dq = torch.zeros(3, 1 + len(self.phase_names), n_agents, device=device)  # [3, G, n]
+        # per env: successes, episodes, return sum, length sum
+        self._episode_sums = torch.zeros(num_envs, 4, device=device)  # [B, 4]
+        # per (stat, group, env, robot): dq_sum, dq_abs_sum, entries; group 0 "all", then phases
+        groups = 1 + len(self.phase_names)
+        self._dq = torch.zeros(3, groups, num_envs, n_agents, device=device)  # [3, G, B, n]
         self.steps = 0
 
     def record(
@@ -55,49 +64,53 @@ class TrainingMetrics:
         self._return += t.reward
         self._length += 1
         done = t.terminated | t.truncated  # [B]
-        finished = done.to(self._return.dtype)
-        self._episode_sums += torch.stack(
-            (
-                t.terminated.sum().to(finished.dtype),
-                finished.sum(),
-                (self._return.mean(-1) * finished).sum(),
-                (self._length * finished).sum(),
-            )
-        )
-        self._return *= (~done).unsqueeze(-1)
-        self._length *= ~done
+        flags = torch.stack((t.terminated, done), -1).to(self._return.dtype)  # [B, 2]
+        ended = torch.stack((self._return.mean(-1), self._length), -1) * flags[:, 1:]  # [B, 2]
+        self._episode_sums += torch.cat((flags, ended), -1)  # [B, 4]
+        keep = ~done
+        self._return *= keep.unsqueeze(-1)
+        self._length *= keep
         share, dq = update_stats["share"], update_stats["dq"]  # [B, n]
-        weight = share.unsqueeze(-1)  # [B, n, 1]
+        per_sample = torch.stack((share * dq, share * dq.abs(), share))  # [3, B, n]
         if self.phase_names:
-            in_phase = phase.unsqueeze(-1) == self._groups  # [B, n, P]
-            weight = torch.cat((weight, weight * in_phase), dim=-1)  # [B, n, G]
-        per_group = torch.stack(
-            (weight * dq.unsqueeze(-1), weight * dq.abs().unsqueeze(-1), weight)
-        )
-        self._dq += per_group.sum(1).transpose(-1, -2)  # [3, G, n]
+            in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
+            self._dq[:, 0] += per_sample
+            self._dq[:, 1:] += per_sample.unsqueeze(1) * in_phase  # [3, P, B, n]
+        else:
+            self._dq[:, 0] += per_sample
         self.steps += 1
 
-    def pop_window(self, num_envs: int) -> dict[str, float]:
-        """Averages over the window since the last call, then starts a new window."""
-        successes, episodes, return_sum, length_sum = self._episode_sums.tolist()
-        dq_sum, dq_abs_sum, entries = self._dq.tolist()  # [G][n] each
+    def pop_window(self) -> list[dict[str, float]]:
+        """Averages over the window since the last call, per run, then starts a new window."""
+        R = self.n_runs
+        episode = self._episode_sums.double().view(R, -1, 4)  # [R, E, 4]
+        envs_per_run = episode.shape[1]
+        episode = episode.sum(1).tolist()  # [R][4]
+        dq = self._dq.double()
+        dq = dq.view(*dq.shape[:2], R, -1, dq.shape[-1]).sum(3)  # [3, G, R, n]
+        dq = dq.permute(2, 0, 1, 3).tolist()  # [R][3][G][n]
         steps = max(self.steps, 1)
-        out = {
-            f"{self.success_name}_per_1000_steps": 1000.0 * successes / (steps * num_envs),
-            "episodes": episodes,
-        }
-        if episodes > 0:
-            out["episode_return"] = return_sum / episodes
-            out["episode_length"] = length_sum / episodes
-        for g, prefix in enumerate(("", *(f"{p}/" for p in self.phase_names))):
-            total = max(sum(entries[g]), 1.0)
-            out[f"{prefix}dq_mean"] = sum(dq_sum[g]) / total
-            out[f"{prefix}dq_abs_mean"] = sum(dq_abs_sum[g]) / total
-            for i in range(self.n_agents):
-                count = max(entries[g][i], 1.0)
-                out[f"{prefix}robot_{i}/dq_mean"] = dq_sum[g][i] / count
-                out[f"{prefix}robot_{i}/dq_abs_mean"] = dq_abs_sum[g][i] / count
+        windows = []
+        for r in range(R):
+            successes, episodes, return_sum, length_sum = episode[r]
+            dq_sum, dq_abs_sum, entries = dq[r]  # [G][n] each
+            out = {
+                f"{self.success_name}_per_1000_steps": 1000.0 * successes / (steps * envs_per_run),
+                "episodes": episodes,
+            }
+            if episodes > 0:
+                out["episode_return"] = return_sum / episodes
+                out["episode_length"] = length_sum / episodes
+            for g, prefix in enumerate(("", *(f"{p}/" for p in self.phase_names))):
+                total = max(sum(entries[g]), 1.0)
+                out[f"{prefix}dq_mean"] = sum(dq_sum[g]) / total
+                out[f"{prefix}dq_abs_mean"] = sum(dq_abs_sum[g]) / total
+                for i in range(self.n_agents):
+                    count = max(entries[g][i], 1.0)
+                    out[f"{prefix}robot_{i}/dq_mean"] = dq_sum[g][i] / count
+                    out[f"{prefix}robot_{i}/dq_abs_mean"] = dq_abs_sum[g][i] / count
+            windows.append(out)
         self._episode_sums.zero_()
         self._dq.zero_()
         self.steps = 0
-        return out
+        return windows

@@ -30,7 +30,10 @@ def draw_frame(ax, env, env_index: int = 0, title: str = "") -> None:
             ax.add_patch(patches.Rectangle((c, r), 1, 1, color="black"))
     game_map = getattr(env, "map", None)
     if game_map is not None:
-        for cell, label, color in ((game_map.start, "S", "tab:green"), (game_map.exit, "E", "tab:red")):
+        for cell, label, color in (
+            (game_map.start, "S", "tab:green"),
+            (game_map.exit, "E", "tab:red"),
+        ):
             r, c = divmod(cell, W)
             ax.add_patch(patches.Rectangle((c, r), 1, 1, color=color, alpha=0.35))
             ax.text(c + 0.5, r + 0.5, label, ha="center", va="center", fontsize=11, weight="bold")

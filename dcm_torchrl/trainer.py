@@ -1,6 +1,12 @@
 """The batched training loop: B environments in lockstep feeding one set of Q tables.
 
-One iteration, for all environments and robots at once::
+With ``runs=R`` the same loop trains ``R`` **independent runs** at once: ``R x num_envs``
+environments, ``[R, n, S, A]`` tables, run ``r`` seeded ``seed + r``; each run is exactly the
+run it would be alone (same draws, same updates, same curves) and logs as its own run
+(``log_runs=separate``, the standard layout ``.../seed_<k>/``) or all as one run with the mean
+and standard deviation over runs (``log_runs=aggregate``).
+
+One iteration, for all runs, environments and robots at once::
 
     q      = Q(s)                       # [B, n, A]
     a      ~ Boltzmann(q / T)           # [B, n]
@@ -26,9 +32,11 @@ from omegaconf import OmegaConf
 from dcm_torchrl.algorithms import build_learner
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
-from dcm_torchrl.evaluation import GreedyEvaluator, table_lookup
+from dcm_torchrl.evaluation import GreedyEvaluator
 from dcm_torchrl.io import save_torch, write_json, write_text
+from dcm_torchrl.logging import ScalarWriter
 from dcm_torchrl.metrics import TrainingMetrics
+from dcm_torchrl.modules import QTable
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
 POLICY_SEED_OFFSET = 1_000_003
@@ -61,40 +69,79 @@ def prepare_run_dir(run_dir: Path, exists: str) -> None:
         f.unlink()
 
 
+def run_dirs(run_dir: Path, cfg: TrainConfig) -> list[Path]:
+    """Where each run of ``cfg`` logs under ``log_runs=separate``.
+
+    In the standard layout (``run_dir`` ends in ``seed_<seed>``) the runs are its siblings
+    ``seed_<seed + r>``, exactly where a single run with that seed would go; otherwise they are
+    subdirectories ``run_dir/seed_<k>``. One run logs into ``run_dir`` itself.
+    """
+    if cfg.runs == 1:
+        return [run_dir]
+    if run_dir.name == f"seed_{cfg.seed}":
+        return [run_dir.parent / f"seed_{s}" for s in cfg.run_seeds]
+    return [run_dir / f"seed_{s}" for s in cfg.run_seeds]
+
+
 class Trainer:
     """Builds env + learner from a :class:`TrainConfig` and runs the loop."""
 
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
+        self.n_runs = R = cfg.runs
+        self.run_seeds = cfg.run_seeds
         self.env = make_env(
-            cfg.env, n_robots=cfg.robots, num_envs=cfg.num_envs, device=self.device, seed=cfg.seed
+            cfg.env,
+            n_robots=cfg.robots,
+            num_envs=cfg.num_envs * R,
+            device=self.device,
+            seed=cfg.seed,
+            n_runs=R,
         )
-        self.learner = build_learner(cfg.algo, self.env, seed=cfg.seed + POLICY_SEED_OFFSET)
+        self.learner = build_learner(
+            cfg.algo, self.env, seed=[s + POLICY_SEED_OFFSET for s in self.run_seeds]
+        )
         self.metrics = TrainingMetrics(
-            cfg.num_envs, cfg.robots, self.env.success_name, self.device, self.env.phase_names
+            cfg.num_envs * R,
+            cfg.robots,
+            self.env.success_name,
+            self.device,
+            self.env.phase_names,
+            n_runs=R,
         )
         self.step_count = 0
-        self.history: dict[str, list[float]] = {}
-        self.eval_history: dict[str, list[float]] = {}
+        self.histories: list[dict[str, list[float]]] = [{} for _ in range(R)]
+        self.eval_histories: list[dict[str, list[float]]] = [{} for _ in range(R)]
         self.env.reset()
         self.evaluator = None
         if cfg.eval_interval > 0:
             eval_env = make_env(
                 cfg.env,
                 n_robots=cfg.robots,
-                num_envs=cfg.eval_envs,
+                num_envs=cfg.eval_envs * R,
                 device=self.device,
                 seed=cfg.seed + EVAL_SEED_OFFSET,
+                n_runs=R,
             )
             eval_env.reset()
             eval_env.adopt_layout(self.env)
             self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
-        self._reference_eval: dict[str, float] | None = None
+        self._reference_eval: list[dict[str, float]] | None = None
+
+    @property
+    def history(self) -> dict[str, list[float]]:
+        """The learning curves of run 0 (the only run unless ``runs > 1``)."""
+        return self.histories[0]
+
+    @property
+    def eval_history(self) -> dict[str, list[float]]:
+        return self.eval_histories[0]
 
     # ------------------------------------------------------------------ the loop
+    @torch.no_grad()
     def train_step(self):
-        """One joint step of every environment, with its update."""
+        """One joint step of every environment, with its update (no autograd, no host sync)."""
         self.learner.policy.set_step(self.step_count)
         observation, _ = self.env.observation()  # [B, n]
         q = self.learner.q_table(observation)  # [B, n, A]
@@ -114,20 +161,21 @@ class Trainer:
         ``variant`` names what sets this run apart from its algorithm's defaults (Hydra's
         override dirname, e.g. ``"algo.waiting=learn"``); comparisons group runs by it.
         ``env_label`` names the env config (e.g. ``box_pushing_rooms``; default ``env.name``).
+
+        Returns the summary of run 0 (``runs=1``, or ``log_runs=separate``) or of the aggregate;
+        :attr:`summaries` holds every summary written.
         """
         self.env_label = env_label or self.cfg.env.name
         cfg = self.cfg
         run_dir = Path(run_dir) if run_dir is not None else None
-        writer = None
-        if run_dir is not None:
-            from torch.utils.tensorboard import SummaryWriter
-
-            prepare_run_dir(run_dir, cfg.exists)
-            write_text(
-                run_dir / "config.yaml",
-                OmegaConf.to_yaml(OmegaConf.structured(self._config_dict())),
-            )
-            writer = SummaryWriter(log_dir=str(run_dir))
+        separate = cfg.log_runs == "separate" or self.n_runs == 1
+        dirs = (run_dirs(run_dir, cfg) if separate else [run_dir]) if run_dir is not None else []
+        writers = []
+        for r, d in enumerate(dirs):
+            prepare_run_dir(d, cfg.exists)
+            config = self._config_dict(r if separate else None)
+            write_text(d / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config)))
+            writers.append(ScalarWriter(d))
         progress = _progress_bar(cfg.total_steps, cfg.progress)
         interrupted = False
         start = window_start = time.perf_counter()
@@ -138,12 +186,12 @@ class Trainer:
                 window_steps += 1
                 if self.step_count % cfg.log_interval == 0 or self.step_count == cfg.total_steps:
                     now = time.perf_counter()
-                    self._log(writer, window_steps / max(now - window_start, 1e-9), progress)
+                    self._log(writers, window_steps / max(now - window_start, 1e-9), progress)
                     window_start, window_steps = now, 0
                 if self.evaluator is not None and (
                     self.step_count % cfg.eval_interval == 0 or self.step_count == cfg.total_steps
                 ):
-                    self.evaluate(writer)
+                    self.evaluate(writers)
                     window_start = time.perf_counter()  # evaluation time is not training time
                 elif progress is not None and self.step_count % 100 == 0:
                     progress.update(100)
@@ -152,75 +200,120 @@ class Trainer:
         finally:
             if progress is not None:
                 progress.close()
-            summary = self._summary(time.perf_counter() - start, interrupted, variant)
-            if run_dir is not None:
-                writer.close()
-                save_torch(run_dir / "qtable.pt", self.learner.q_table.state_dict())
-                write_json(run_dir / "summary.json", summary)
+            wall = time.perf_counter() - start
+            if separate:
+                self.summaries = [
+                    self._summary(wall, interrupted, variant, r) for r in range(self.n_runs)
+                ]
+            else:
+                self.summaries = [self._aggregate_summary(wall, interrupted, variant)]
+            tables = self.learner.q_table.run_tables()  # [R, n, S, A]
+            for r, d in enumerate(dirs):
+                writers[r].close()
+                table = tables[r] if separate else tables
+                save_torch(d / "qtable.pt", self._table_state(table))
+                write_json(d / "summary.json", self.summaries[r])
         if interrupted:
             raise KeyboardInterrupt
-        return summary
+        return self.summaries[0]
+
+    def _table_state(self, table: torch.Tensor) -> dict:
+        """What ``qtable.pt`` holds: a ``QTable`` state dict (``[n, S, A]`` for one run)."""
+        if self.n_runs == 1:
+            return self.learner.q_table.state_dict()
+        return {"table": table.detach().clone()}
 
     # ------------------------------------------------------------------ evaluation
-    def reference_evaluation(self) -> dict[str, float]:
-        """Greedy evaluation of the env's hand-coded policy (computed once), plus the BFS optimum."""
+    def reference_evaluation(self, run: int = 0) -> dict[str, float]:
+        """Greedy evaluation of the env's hand-coded policy (once), plus the BFS optimum."""
+        return self._reference_evaluations()[run]
+
+    def _reference_evaluations(self) -> list[dict[str, float]]:
         if self._reference_eval is None:
-            env, out = self.env, {}
+            env, R = self.env, self.n_runs
+            out: list[dict[str, float]] = [{} for _ in range(R)]
             if hasattr(env, "reference_values"):
-                reference = table_lookup(env.reference_values())
-                result = self.evaluator.evaluate(reference, self.cfg.eval_steps)
-                out = {f"reference_{k}": v for k, v in result.items()}
+                reference = QTable(env.n_robots, env.n_states, env.n_actions, n_runs=R)
+                reference = reference.to(self.device)
+                for r in range(R):  # once per training, off the hot path
+                    reference.run_tables().data[r] = env.reference_values(run=r)
+                results = self.evaluator.evaluate(reference, self.cfg.eval_steps)
+                out = [{f"reference_{k}": v for k, v in res.items()} for res in results]
             if hasattr(env, "shortest_steps"):
-                out["shortest_steps"] = float(env.shortest_steps())
+                for r in range(R):
+                    out[r]["shortest_steps"] = float(env.shortest_steps(run=r))
             self._reference_eval = out
         return self._reference_eval
 
-    def evaluate(self, writer=None) -> dict[str, float]:
-        """Greedy evaluation of the current tables, logged under ``eval/``."""
-        result = self.evaluator.evaluate(self.learner.q_table, self.cfg.eval_steps)
-        result.update(self.reference_evaluation())
-        if "steps_to_finish" in result and "shortest_steps" in result:
-            result["steps_to_finish_over_shortest"] = (
-                result["steps_to_finish"] / result["shortest_steps"]
-            )
-        self.eval_history.setdefault("step", []).append(self.step_count)
-        for key, value in result.items():
-            self.eval_history.setdefault(key, []).append(value)
-            if writer is not None:
-                writer.add_scalar(f"eval/{key}", value, self.step_count)
-        if writer is not None:
-            writer.flush()
-        return result
+    def evaluate(self, writers=()) -> list[dict[str, float]]:
+        """Greedy evaluation of the current tables, per run, logged under ``eval/``."""
+        results = self.evaluator.evaluate(self.learner.q_table, self.cfg.eval_steps)
+        for r, result in enumerate(results):
+            result.update(self._reference_evaluations()[r])
+            if "steps_to_finish" in result and "shortest_steps" in result:
+                result["steps_to_finish_over_shortest"] = (
+                    result["steps_to_finish"] / result["shortest_steps"]
+                )
+            history = self.eval_histories[r]
+            history.setdefault("step", []).append(self.step_count)
+            for key, value in result.items():
+                history.setdefault(key, []).append(value)
+        self._write(writers, results, lambda key: f"eval/{key}")
+        return results
 
     # ------------------------------------------------------------------ logging
-    def _log(self, writer, steps_per_second: float, progress) -> None:
-        window = self.metrics.pop_window(self.cfg.num_envs)
+    def _write(self, writers, windows: list[dict[str, float]], tag) -> None:
+        """One writer per run, or one writer for the mean (and ``<key>_std``) over runs."""
+        if not writers:
+            return
         step = self.step_count
-        window["steps_per_second"] = steps_per_second
-        window["agent_steps_per_second"] = steps_per_second * self.cfg.num_envs * self.cfg.robots
-        self.history.setdefault("step", []).append(step)
-        for key, value in window.items():
-            if "robot_" not in key:  # per-robot curves go to TensorBoard only
-                self.history.setdefault(key, []).append(value)
-        if writer is not None:
+        if len(writers) == len(windows):
+            for writer, window in zip(writers, windows, strict=True):
+                for key, value in window.items():
+                    if not math.isnan(value):
+                        writer.add_scalar(tag(key), value, step)
+                writer.flush()
+            return
+        writer = writers[0]
+        for key, (mean, std) in _mean_std(windows).items():
+            if not math.isnan(mean):
+                writer.add_scalar(tag(key), mean, step)
+                writer.add_scalar(tag(f"{key}_std"), std, step)
+        writer.flush()
+
+    def _log(self, writers, steps_per_second: float, progress) -> None:
+        windows = self.metrics.pop_window()
+        step = self.step_count
+        for window, history in zip(windows, self.histories, strict=True):
+            window["steps_per_second"] = steps_per_second
+            window["agent_steps_per_second"] = (
+                steps_per_second * self.cfg.num_envs * self.n_runs * self.cfg.robots
+            )
+            history.setdefault("step", []).append(step)
             for key, value in window.items():
-                group = "perf" if "per_second" in key else "train"
-                if not math.isnan(value):
-                    writer.add_scalar(f"{group}/{key}", value, step)
-            writer.flush()
+                if "robot_" not in key:  # per-robot curves go to TensorBoard only
+                    history.setdefault(key, []).append(value)
+        self._write(
+            writers, windows, lambda key: f"{'perf' if 'per_second' in key else 'train'}/{key}"
+        )
         if progress is not None:
             progress.n = step
             success_key = f"{self.env.success_name}_per_1000_steps"
-            progress.set_postfix({success_key: f"{window[success_key]:.1f}"}, refresh=True)
+            mean = sum(w[success_key] for w in windows) / len(windows)
+            progress.set_postfix({success_key: f"{mean:.1f}"}, refresh=True)
 
-    def _config_dict(self) -> dict:
+    def _config_dict(self, run: int | None = None) -> dict:
+        """The resolved config; for one run of several, as if that run had been trained alone."""
         cfg = asdict(self.cfg)
+        if run is not None and self.n_runs > 1:
+            cfg.update(seed=self.run_seeds[run], runs=1)
         return cfg
 
-    def _summary(self, wall_time: float, interrupted: bool, variant: str) -> dict:
+    def _summary(self, wall_time: float, interrupted: bool, variant: str, run: int = 0) -> dict:
         cfg = self.cfg
+        history, eval_history = self.histories[run], self.eval_histories[run]
         success_key = f"{self.env.success_name}_per_1000_steps"
-        curve = self.history.get(success_key, [])
+        curve = history.get(success_key, [])
         tail = curve[-max(1, len(curve) // 10) :]  # last 10 % of the windows
         return {
             "env": self.env_label,
@@ -228,8 +321,9 @@ class Trainer:
             "variant": variant,
             "label": f"{cfg.algo.name}[{variant}]" if variant else cfg.algo.name,
             "robots": cfg.robots,
-            "seed": cfg.seed,
+            "seed": self.run_seeds[run],
             "num_envs": cfg.num_envs,
+            "runs_in_process": self.n_runs,
             "steps": self.step_count,
             "total_steps": cfg.total_steps,
             "completed": self.step_count >= cfg.total_steps,
@@ -238,12 +332,60 @@ class Trainer:
             "success_metric": success_key,
             "final": {
                 success_key: sum(tail) / len(tail) if tail else float("nan"),
-                **{f"eval/{k}": v[-1] for k, v in self.eval_history.items() if k != "step"},
+                **{f"eval/{k}": v[-1] for k, v in eval_history.items() if k != "step"},
             },
-            "history": self.history,
-            "eval_history": self.eval_history,
-            "config": self._config_dict(),
+            "history": history,
+            "eval_history": eval_history,
+            "config": self._config_dict(run),
         }
+
+    def _aggregate_summary(self, wall_time: float, interrupted: bool, variant: str) -> dict:
+        """One summary for all runs: curves are means over runs, ``<key>_std`` their spread."""
+        summary = self._summary(wall_time, interrupted, variant, 0)
+        summary["seed"] = self.cfg.seed
+        summary["run_seeds"] = self.run_seeds
+        summary["config"] = self._config_dict()
+
+        def combine(histories):
+            out = {"step": histories[0].get("step", [])}
+            # Keys logged at every window of every run (``episode_return`` is absent from a
+            # window in which no episode ended, so its points would not line up).
+            keys = [
+                k
+                for k in histories[0]
+                if k != "step" and all(len(h.get(k, ())) == len(out["step"]) for h in histories)
+            ]
+            for key in keys:
+                points = list(zip(*(h[key] for h in histories), strict=True))
+                stats = [_mean_std_values(p) for p in points]
+                out[key] = [m for m, _ in stats]
+                out[f"{key}_std"] = [s for _, s in stats]
+            return out
+
+        summary["history"] = combine(self.histories)
+        summary["eval_history"] = combine(self.eval_histories)
+        finals = [
+            self._summary(wall_time, interrupted, variant, r)["final"] for r in range(self.n_runs)
+        ]
+        shared = [k for k in finals[0] if all(k in f for f in finals)]
+        summary["final"] = {k: _mean_std_values([f[k] for f in finals])[0] for k in shared}
+        summary["final_per_run"] = finals
+        return summary
+
+
+def _mean_std_values(values) -> tuple[float, float]:
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        return float("nan"), float("nan")
+    mean = sum(values) / len(values)
+    var = sum((v - mean) ** 2 for v in values) / max(len(values) - 1, 1)
+    return mean, math.sqrt(var)
+
+
+def _mean_std(windows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
+    """Mean and sample standard deviation over runs of every key the runs share."""
+    keys = [k for k in windows[0] if all(k in w for w in windows)]
+    return {k: _mean_std_values([w[k] for w in windows]) for k in keys}
 
 
 def _progress_bar(total: int, enabled: bool):

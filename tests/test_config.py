@@ -106,11 +106,19 @@ def test_more_bad_values(override, message):
 def test_box_pushing_comes_with_its_tuned_preset_and_the_paper_preset_restores_the_paper():
     tuned = load("env=box_pushing")
     assert tuned.robots == 2 and tuned.total_steps == 30000
-    assert (tuned.algo.alpha, tuned.algo.beta, tuned.algo.exploration) == (0.1, 0.01, "epsilon_greedy")
+    assert (tuned.algo.alpha, tuned.algo.beta, tuned.algo.exploration) == (
+        0.1,
+        0.01,
+        "epsilon_greedy",
+    )
     paper = load("env=box_pushing", "preset=paper")
     assert paper.robots == 2
     assert (paper.algo.alpha, paper.algo.gamma, paper.algo.beta) == (0.9, 0.9, None)
-    assert (paper.algo.exploration, paper.algo.temperature, paper.algo.anneal_steps) == ("boltzmann", 1.0, 0)
+    assert (paper.algo.exploration, paper.algo.temperature, paper.algo.anneal_steps) == (
+        "boltzmann",
+        1.0,
+        0,
+    )
     iql = load("env=box_pushing", "algo=iql")
     assert iql.algo.alpha == 0.1 and not hasattr(iql.algo, "beta")
     # The command line still wins over a preset.

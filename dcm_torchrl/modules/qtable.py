@@ -40,7 +40,11 @@ class QTable(nn.Module):
         super().__init__()
         self.n_agents, self.n_states, self.n_actions = n_agents, n_states, n_actions
         self.n_runs = 1 if n_runs is None else int(n_runs)
-        shape = (n_agents, n_states, n_actions) if n_runs is None else (n_runs, n_agents, n_states, n_actions)
+        shape = (
+            (n_agents, n_states, n_actions)
+            if n_runs is None
+            else (n_runs, n_agents, n_states, n_actions)
+        )
         self.table = nn.Parameter(torch.full(shape, float(init)))  # [(R,) n, S, A]
         # First flat row of (run r, robot i): (r * n + i) * S, as [R, 1, n].
         base = torch.arange(self.n_runs * n_agents).view(self.n_runs, 1, n_agents) * n_states

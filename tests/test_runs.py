@@ -1,0 +1,183 @@
+"""Independent runs in one process, and the counter-based random streams they rest on."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from dcm_torchrl.envs import BoxPushingEnv, MovingTargetEnv
+from dcm_torchrl.rng import CounterRNG, env_keys, mix32
+from dcm_torchrl.train import CONFIG_DIR
+from dcm_torchrl.trainer import Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config(*overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return OmegaConf.to_object(compose("config", overrides=["progress=false", *overrides]))
+
+
+# ---------------------------------------------------------------------------- the RNG
+def test_mix32_matches_a_python_reference():
+    def lowbias32(x):
+        x ^= x >> 16
+        x = (x * 0x7FEB352D) & 0xFFFFFFFF
+        x ^= x >> 15
+        x = (x * 0x846CA68B) & 0xFFFFFFFF
+        return x ^ (x >> 16)
+
+    xs = [0, 1, 2, 12345, 2**31 - 1, 2**31, 2**32 - 1]
+    assert mix32(torch.tensor(xs)).tolist() == [lowbias32(x) for x in xs]
+
+
+def test_uniform_bits_and_integers():
+    rng = CounterRNG(env_keys([0, 1], per_run=500))
+    u = rng.uniform((200,), stream=3)  # [1000, 200]
+    assert u.shape == (1000, 200) and (u > 0).all() and (u < 1).all()
+    counts = torch.histc(u, bins=20, min=0, max=1)
+    expected = u.numel() / 20
+    chi2 = ((counts - expected) ** 2 / expected).sum()
+    assert chi2 < 60, chi2  # 19 degrees of freedom: p < 1e-5 beyond ~50
+    k = rng.randint(7, (100,), stream=4)  # [1000, 100]
+    freq = torch.bincount(k.flatten(), minlength=7).float() / k.numel()
+    assert k.min() == 0 and k.max() == 6 and ((freq - 1 / 7).abs() < 0.005).all()
+    # Neighbouring elements, keys, counters and streams are uncorrelated.
+    assert abs(torch.corrcoef(torch.stack((u[:, 0], u[:, 1])))[0, 1]) < 0.1
+    assert abs(torch.corrcoef(torch.stack((u[:-1, 0], u[1:, 0])))[0, 1]) < 0.1
+    rng.advance()
+    v = rng.uniform((200,), stream=3)
+    assert abs(torch.corrcoef(torch.stack((u.flatten(), v.flatten())))[0, 1]) < 0.01
+    w = rng.uniform((200,), stream=5)
+    assert abs(torch.corrcoef(torch.stack((w.flatten(), v.flatten())))[0, 1]) < 0.01
+
+
+def test_keys_do_not_depend_on_the_batch():
+    alone = env_keys([12], per_run=3)
+    batched = env_keys([10, 11, 12, 13], per_run=3)
+    assert torch.equal(batched[6:9], alone)
+    assert len(set(env_keys(list(range(100)), per_run=100).tolist())) == 10_000
+
+
+def test_rng_state_round_trip():
+    rng = CounterRNG(env_keys([3], per_run=4))
+    rng.advance(5)
+    saved = rng.get_state()
+    a = rng.uniform((8,))
+    rng.advance(3)
+    rng.set_state(saved)
+    assert torch.equal(rng.uniform((8,)), a)
+
+
+# ---------------------------------------------------------------------------- envs
+@pytest.mark.parametrize("env_class", [MovingTargetEnv, BoxPushingEnv])
+def test_a_run_inside_a_batch_of_envs_draws_what_it_draws_alone(env_class):
+    E, n, T = 3, 2, 120
+    options = {"redraw_box": True} if env_class is BoxPushingEnv else {}
+    alone = env_class(n_robots=n, num_envs=E, max_steps=15, seed=12, **options)
+    batch = env_class(n_robots=n, num_envs=4 * E, max_steps=15, seed=10, n_runs=4, **options)
+    alone.reset(), batch.reset()
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(T):
+        act = torch.randint(0, 4, (4 * E, n), generator=gen)
+        t = batch.step_tensors(act)
+        ta = alone.step_tensors(act[2 * E : 3 * E])
+        for x, y in zip(t, ta, strict=True):
+            assert torch.equal(x[2 * E : 3 * E], y)
+        batch.reset_finished(t.terminated | t.truncated)
+        alone.reset_finished(ta.terminated | ta.truncated)
+
+
+def test_each_run_draws_its_own_box():
+    env = BoxPushingEnv(n_robots=1, num_envs=2 * 5, n_runs=5, seed=0)
+    env.reset()
+    homes = env.run_view(env.state["box_home"])  # [R, E]
+    assert (homes == homes[:, :1]).all()  # one box per run
+    for r in range(5):
+        alone = BoxPushingEnv(n_robots=1, num_envs=2, seed=r)
+        alone.reset()
+        assert alone.box_home() == env.box_home(run=r)
+
+
+# ---------------------------------------------------------------------------- training
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["algo=dcm"],
+        ["algo=hysteretic", "algo.exploration=epsilon_greedy"],
+        ["env=box_pushing", "algo=vdn", "eval_interval=100", "eval_steps=30", "eval_envs=2"],
+    ],
+)
+def test_a_run_inside_runs_matches_the_run_trained_alone(overrides):
+    common = ["robots=2", "num_envs=3", "total_steps=200", "log_interval=50", *overrides]
+    together = Trainer(config(*common, "runs=4", "seed=10", "eval_interval=0"))
+    alone = Trainer(config(*common, "runs=1", "seed=12", "eval_interval=0"))
+    if "eval_interval=100" in overrides:
+        together = Trainer(config(*common, "runs=4", "seed=10"))
+        alone = Trainer(config(*common, "runs=1", "seed=12"))
+    together.train(), alone.train()
+    assert torch.equal(together.learner.q_table.table[2], alone.learner.q_table.table)
+    perf = ("steps_per_second", "agent_steps_per_second")
+    a = {k: v for k, v in together.histories[2].items() if k not in perf}
+    b = {k: v for k, v in alone.history.items() if k not in perf}
+    assert a == b
+    assert together.eval_histories[2] == alone.eval_history
+    assert together.learner.q_table.table[1].abs().sum() > 0
+    assert not torch.equal(together.learner.q_table.table[1], alone.learner.q_table.table)
+
+
+def test_runs_log_separately_in_the_standard_layout(tmp_path):
+    cmd = [
+        sys.executable,
+        str(ROOT / "train.py"),
+        "robots=2",
+        "num_envs=2",
+        "total_steps=60",
+        "log_interval=30",
+        "eval_interval=0",
+        "progress=false",
+        "seed=5",
+        "runs=3",
+    ]
+    subprocess.run(cmd, cwd=tmp_path, check=True, timeout=300)
+    base = tmp_path / "runs/moving_target/robots_2/dcm/num_envs=2,total_steps=60"
+    for seed in (5, 6, 7):
+        summary = json.loads((base / f"seed_{seed}/summary.json").read_text())
+        assert summary["seed"] == seed and summary["completed"]
+        assert summary["label"] == "dcm[num_envs=2,total_steps=60]"
+        assert summary["config"]["runs"] == 1 and summary["config"]["seed"] == seed
+        assert torch.load(base / f"seed_{seed}/qtable.pt")["table"].shape == (2, 362, 4)
+        assert len(list((base / f"seed_{seed}").glob("events.out.tfevents.*"))) == 1
+
+    from dcm_torchrl.results import find_summaries, group_runs
+
+    groups = group_runs(find_summaries([tmp_path / "runs"]))
+    assert len(groups) == 1 and sorted(groups[0].seeds) == [5, 6, 7]
+
+
+def test_runs_log_as_one_aggregate(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    cfg = config(
+        "robots=2", "num_envs=2", "total_steps=60", "log_interval=30", "runs=3",
+        "log_runs=aggregate", "eval_interval=0",
+    )  # fmt: skip
+    trainer = Trainer(cfg)
+    summary = trainer.train(run_dir=tmp_path / "agg")
+    assert summary["run_seeds"] == [0, 1, 2] and len(summary["final_per_run"]) == 3
+    curves = [h["captures_per_1000_steps"] for h in trainer.histories]
+    mean = [sum(p) / 3 for p in zip(*curves, strict=True)]
+    assert summary["history"]["captures_per_1000_steps"] == pytest.approx(mean)
+    assert len(summary["history"]["captures_per_1000_steps_std"]) == 2
+    acc = EventAccumulator(str(tmp_path / "agg"))
+    acc.Reload()
+    tags = acc.Tags()["scalars"]
+    assert "train/captures_per_1000_steps" in tags and "train/dq_mean_std" in tags
+    assert torch.load(tmp_path / "agg/qtable.pt")["table"].shape == (3, 2, 362, 4)
