@@ -96,10 +96,15 @@ class CounterRNG:
         self.counter += steps
 
     def _base(self, stream: int, counter: int | None) -> torch.Tensor:
-        """Per-key hash of (key, counter, stream), ``[K, 1]``."""
+        """Per-key offset of (key, counter, stream), ``[K, 1]``.
+
+        Keys are already mixed and the salt is mixed on the host, so one xor suffices here;
+        the single mix per element in :meth:`bits` then decorrelates everything (halving the
+        integer ops per draw, which dominate the cost of a draw in eager mode).
+        """
         c = self.counter if counter is None else int(counter)
         salt = mix32_int(mix32_int(c & MASK32) + (c >> 32) + stream * _GOLDEN)
-        return mix32(self.keys ^ salt).unsqueeze(-1)  # [K, 1]
+        return (self.keys ^ salt).unsqueeze(-1)  # [K, 1]
 
     def bits(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
         """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``."""
