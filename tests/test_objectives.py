@@ -282,3 +282,14 @@ def test_dcm_with_neighbors_uses_the_next_positions():
     table.table.data.copy_(torch.tensor(q))
     TabularQUpdate(loss, alpha=1.0).step(near)
     assert table.table[:, 0, 0].tolist() == [3.0, 3.0]  # 0.5 * (4 + 8) / 2
+
+
+def test_float64_tables_update_exactly():
+    table = QTable(1, 1, 2).double()
+    table.table.data.copy_(torch.tensor([[[0.0, 10.0]]], dtype=torch.float64))
+    loss = MultiQLoss(table, make_correlation("identity", 1).double(), gamma=0.0)
+    update = TabularQUpdate(loss, alpha=0.5, beta=0.1)
+    t = transition([[0], [0]], [[0], [1]], [[10.0], [0.0]], [[0], [0]])
+    update.step(t._replace(reward=t.reward.double()))
+    assert table.table.dtype == torch.float64
+    assert table.table[0, 0].tolist() == [5.0, 10.0 - 0.1 * 10.0]  # beta exactly 0.1

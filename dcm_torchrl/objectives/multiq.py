@@ -193,7 +193,7 @@ class MultiQLoss(MultiRobotTDLoss):
 
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
-        next_value = next_q.detach().max(-1).values  # V_j(s'_j), [B, n]
+        next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
         f = self.correlation(next_position)  # [n, n] or [B, n, n]
         if self.waiting == "excluded":
             f = f * acting.unsqueeze(-2)  # drop columns of waiting robots, [B, n, n]
@@ -222,7 +222,7 @@ class VDNLoss(MultiRobotTDLoss):
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
         member = acting.to(reward.dtype) if self.waiting == "excluded" else torch.ones_like(reward)
-        next_value = next_q.detach().max(-1).values  # V_j(s'_j), [B, n]
+        next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
         not_done = (~terminated).to(reward.dtype)  # [B]
         delta = (
             (reward * member).sum(-1)

@@ -50,7 +50,8 @@ class TabularQUpdate:
         self.alpha = float(alpha)
         self.beta = None if beta is None else float(beta)
         size = table.table.numel()
-        self._counts = torch.zeros(size, device=table.table.device)  # scratch, kept at 0
+        # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts).
+        self._counts = torch.zeros(size, dtype=table.table.dtype, device=table.table.device)
         self._sums = torch.zeros_like(self._counts) if beta is not None else None  # scratch
 
     def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -87,7 +88,8 @@ class TabularQUpdate:
             rate = self.alpha
         else:  # the sign of the entry's mean TD error picks its rate
             self._sums.index_add_(0, index, flat_delta * share)
-            rate = torch.where(self._sums[index] < 0, self.beta, self.alpha)  # [B*n]
+            rate = torch.full_like(flat_delta, self.alpha)  # [B*n], exact in the table's dtype
+            rate.masked_fill_(self._sums[index] < 0, self.beta)
             self._sums.index_fill_(0, index, 0.0)
         flat_table.index_add_(0, index, rate * flat_delta * share)
 
