@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -91,6 +92,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         self.n_runs = R = cfg.runs
         self.run_seeds = cfg.run_seeds
+        self.diverged_at: list[int | None] = [None] * R
         self.env = make_env(
             cfg.env,
             n_robots=cfg.robots,
@@ -281,7 +283,25 @@ class Trainer:
                 writer.add_scalar(tag(f"{key}_std"), std, step)
         writer.flush()
 
+    def _check_finite(self) -> None:
+        """Records the first window at which a run's table holds inf or NaN (a divergence).
+
+        One reduction per logging window, off the hot path. Training goes on, so that the
+        curves show what a diverged learner does, and the summary says when it happened.
+        """
+        table = self.learner.q_table.table.detach()
+        finite = torch.isfinite(table).flatten(start_dim=table.dim() - 3).all(-1)  # [R] or []
+        for run, ok in enumerate(finite.reshape(-1).tolist()):
+            if not ok and self.diverged_at[run] is None:
+                self.diverged_at[run] = self.step_count
+                warnings.warn(
+                    f"run {run} (seed {self.run_seeds[run]}): Q table not finite at step "
+                    f"{self.step_count}; the update diverged (see docs/theory.md)",
+                    stacklevel=2,
+                )
+
     def _log(self, writers, steps_per_second: float, progress) -> None:
+        self._check_finite()
         windows = self.metrics.pop_window()
         step = self.step_count
         for window, history in zip(windows, self.histories, strict=True):
@@ -328,6 +348,7 @@ class Trainer:
             "total_steps": cfg.total_steps,
             "completed": self.step_count >= cfg.total_steps,
             "interrupted": interrupted,
+            "diverged_at": self.diverged_at[run],
             "wall_time_s": wall_time,
             "success_metric": success_key,
             "final": {

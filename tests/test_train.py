@@ -238,3 +238,30 @@ def test_exploration_schedule_is_applied_by_the_trainer():
     trainer = Trainer(cfg)
     trainer.train()
     assert trainer.learner.policy.epsilon == 0.0
+
+
+def test_a_diverging_update_is_reported(recwarn):
+    """VDN with a step of alpha per robot entry is unstable for n alpha >= 2 (docs/theory.md)."""
+    cfg = config(
+        "algo=vdn",
+        "algo.step=per_robot",
+        "robots=8",
+        "num_envs=8",
+        "total_steps=3000",
+        "log_interval=500",
+        "eval_interval=0",
+    )
+    summary = Trainer(cfg).train()
+    assert summary["diverged_at"] is not None
+    assert any("diverged" in str(w.message) for w in recwarn)
+    stable = Trainer(
+        config(
+            "algo=vdn",
+            "robots=8",
+            "num_envs=8",
+            "total_steps=1000",
+            "log_interval=500",
+            "eval_interval=0",
+        )
+    ).train()
+    assert stable["diverged_at"] is None
