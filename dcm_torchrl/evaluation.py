@@ -59,8 +59,8 @@ class GreedyEvaluator:
                 "episodes_finished": successes,
                 "episodes_truncated": truncations,
             }
-            if successes > 0:
-                out["steps_to_finish"] = length_sum / successes
+            # NaN, not absent, when nothing finished: every evaluation logs the same keys.
+            out["steps_to_finish"] = length_sum / successes if successes > 0 else float("nan")
             results.append(out)
         return results
 

@@ -7,6 +7,7 @@ same directory and moved into place with ``os.replace``, which is atomic on POSI
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -40,8 +41,20 @@ def _umask() -> int:
     return mask
 
 
+def _strict(value: Any) -> Any:
+    """NaN and infinities become null, so that the file is standard JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
 def write_json(path: str | os.PathLike, data: Any) -> Path:
-    payload = (json.dumps(data, indent=2, sort_keys=True) + "\n").encode()
+    """Writes standard JSON (NaN as null), atomically."""
+    payload = (json.dumps(_strict(data), indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
     return atomic_write(path, lambda f: f.write(payload))
 
 

@@ -57,13 +57,19 @@ def group_runs(
             continue
         key_metric = metric or s["success_metric"]
         history = s["history"]
+        if key_metric.startswith(
+            "eval/"
+        ):  # greedy-evaluation curves, e.g. eval/tasks_per_1000_steps
+            history = {
+                k if k == "step" else f"eval/{k}": v for k, v in s.get("eval_history", {}).items()
+            }
         if key_metric not in history:
             raise KeyError(
                 f"metric {key_metric!r} not in {s['run_dir']}/summary.json; have {sorted(history)}"
             )
         key = (s["env"], s["robots"], s.get("label", s["algo"]))
         g = groups.setdefault(key, RunGroup(*key, metric=key_metric))
-        curve = history[key_metric]
+        curve = [float("nan") if v is None else v for v in history[key_metric]]  # null = NaN
         if g.steps and history["step"] != g.steps:
             raise ValueError(
                 f"runs of {key} log at different steps; compare runs of the same length"
@@ -133,7 +139,7 @@ def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:
         panels[(g.env, g.robots)].append(g)
     keys = sorted(panels)
     fig, axes = plt.subplots(
-        1, len(keys), figsize=(5 * len(keys), 3.8), squeeze=False, sharey=False
+        1, len(keys), figsize=(max(7, 5 * len(keys)), 3.8), squeeze=False, sharey=False
     )
     labels = sorted({g.label for g in groups})
     colors = {label: plt.cm.tab10(i % 10) for i, label in enumerate(labels)}
