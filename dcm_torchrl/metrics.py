@@ -102,15 +102,21 @@ class TrainingMetrics:
                 out["episode_return"] = return_sum / episodes
                 out["episode_length"] = length_sum / episodes
             for g, prefix in enumerate(("", *(f"{p}/" for p in self.phase_names))):
-                total = max(sum(entries[g]), 1.0)
-                out[f"{prefix}dq_mean"] = sum(dq_sum[g]) / total
-                out[f"{prefix}dq_abs_mean"] = sum(dq_abs_sum[g]) / total
+                # No update in a window is no data (NaN), not a dQ of zero: a phase that is
+                # never reached must not look converged.
+                total = sum(entries[g])
+                out[f"{prefix}dq_mean"] = _ratio(sum(dq_sum[g]), total)
+                out[f"{prefix}dq_abs_mean"] = _ratio(sum(dq_abs_sum[g]), total)
+                out[f"{prefix}updates_per_step"] = total / steps
                 for i in range(self.n_agents):
-                    count = max(entries[g][i], 1.0)
-                    out[f"{prefix}robot_{i}/dq_mean"] = dq_sum[g][i] / count
-                    out[f"{prefix}robot_{i}/dq_abs_mean"] = dq_abs_sum[g][i] / count
+                    out[f"{prefix}robot_{i}/dq_mean"] = _ratio(dq_sum[g][i], entries[g][i])
+                    out[f"{prefix}robot_{i}/dq_abs_mean"] = _ratio(dq_abs_sum[g][i], entries[g][i])
             windows.append(out)
         self._episode_sums.zero_()
         self._dq.zero_()
         self.steps = 0
         return windows
+
+
+def _ratio(total: float, count: float) -> float:
+    return total / count if count > 0 else float("nan")

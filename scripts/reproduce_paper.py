@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -202,7 +203,7 @@ def figure_dq(runs_dir: Path, out: Path) -> dict:
                     continue
                 _band(ax, g.steps, g.curves, label, COLORS.get(label, "k"))
                 c = torch.tensor(g.curves)
-                facts[(label, metric)] = (c[:, :2].mean().item(), c[:, -2:].mean().item())
+                facts[(label, metric)] = (c[:, :2].nanmean().item(), c[:, -2:].nanmean().item())
             ax.axhline(0.0, color="k", linewidth=0.6)
             _finish(ax, f"{phase} phase: mean {'|dQ|' if 'abs' in kind else 'dQ'}")
     fig.suptitle("Fig. 2 / 3: mean dQ of two robots, box task, alpha = gamma = 0.9, T = 1")
@@ -265,7 +266,14 @@ def figure_captures(runs_dir: Path, out: Path, robots) -> dict:
 
 # ---------------------------------------------------------------------------- report
 def write_report(
-    plan: Plan, dq: dict, tasks: dict, captures: dict, doc: Path, figures: Path, command: str
+    plan: Plan,
+    dq: dict,
+    tasks: dict,
+    captures: dict,
+    doc: Path,
+    figures: Path,
+    command: str,
+    minutes: float,
 ) -> None:
     rel = figures.relative_to(doc.parent) if figures.is_relative_to(doc.parent) else figures
     lines = [
@@ -273,7 +281,8 @@ def write_report(
         "",
         f"Made by `{command}` ({plan.seeds} seeds per curve; moving target {plan.moving_steps} "
         f"steps with one environment per run; box task {plan.box_steps} steps with 16 "
-        "environments per run). Bands are 95 % bootstrap intervals of the mean over seeds. "
+        f"environments per run; {len(plan.jobs)} runs in {minutes:.1f} minutes of wall time on "
+        f"{_machine()}). Bands are 95 % bootstrap intervals of the mean over seeds. "
         "Rerun the command to regenerate this page and its figures.",
         "",
         f"![Fig. 2 and 3]({rel}/fig2_fig3_dq.png)",
@@ -345,6 +354,12 @@ def write_report(
     write_text(doc, "\n".join(lines))
 
 
+def _machine() -> str:
+    import os
+
+    return f"{os.cpu_count()} CPU cores, torch {torch.__version__}"
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -371,6 +386,7 @@ def main(argv=None) -> int:
     plan = make_plan(args.quick, args.seeds, args.overrides)
     runs_dir = args.runs / ("quick" if args.quick else "full")
     print(f"{len(plan.jobs)} runs, {args.jobs} at a time, into {runs_dir}", flush=True)
+    start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for k, run_dir in enumerate(
             pool.map(run_job, plan.jobs, [str(runs_dir)] * len(plan.jobs)), 1
@@ -382,7 +398,8 @@ def main(argv=None) -> int:
     captures = figure_captures(runs_dir, figures, plan.robots)
     command = "python scripts/reproduce_paper.py" + (" --quick" if args.quick else "")
     command += "".join(f" {o}" for o in args.overrides)
-    write_report(plan, dq, tasks, captures, args.out / "reproduction.md", figures, command)
+    minutes = (time.perf_counter() - start) / 60
+    write_report(plan, dq, tasks, captures, args.out / "reproduction.md", figures, command, minutes)
     print(f"wrote {args.out / 'reproduction.md'} and {figures}/*.png")
     return 0
 
