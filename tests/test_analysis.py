@@ -240,7 +240,6 @@ def test_hysteretic_pieces_with_the_real_update():
     check = an.empirical_check(cfg, 3, reward=reward, q0=q0, steps=40)
     e = check["history"] - q_star  # [41, 3]; with f = I every robot is its own scalar system
     ratio = e[1:] / e[:-1]
-    # (atol: TabularQUpdate's hysteretic rate is a float32 tensor, beta = 0.1 rounds at 1e-9)
     assert close(ratio[:, 0], 1 - beta * (1 - gamma), atol=1e-8)
     assert close(ratio[:, 1:], 1 - alpha * (1 - gamma), atol=1e-8)
     pieces = an.linearise(cfg, 3, torch.eye(3, dtype=D))
@@ -259,7 +258,7 @@ def test_dcm_with_hysteresis_switches_pieces_but_contracts():
     q = check["history"]  # [601, n]
     f = torch.full((n, n), 1 / n, dtype=D)
     delta = reward + gamma * q[:-1] @ f.T - q[:-1]  # [600, n] the TD errors the code saw
-    rate = torch.where(delta < 0, beta, alpha)  # the piece picked by each sign
+    rate = torch.where(delta < 0, torch.tensor(beta, dtype=D), torch.tensor(alpha, dtype=D))
     assert close(q[1:], q[:-1] + rate * delta, atol=1e-12)
     assert (delta < 0).any() and (delta > 0).any()  # both pieces were used
     # every piece is a sup-norm contraction around the same Q*: the switched system converges

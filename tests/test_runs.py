@@ -127,8 +127,8 @@ def test_a_run_inside_runs_matches_the_run_trained_alone(overrides):
     perf = ("steps_per_second", "agent_steps_per_second")
     a = {k: v for k, v in together.histories[2].items() if k not in perf}
     b = {k: v for k, v in alone.history.items() if k not in perf}
-    assert a == b
-    assert together.eval_histories[2] == alone.eval_history
+    assert _nan_as_none(a) == _nan_as_none(b)  # NaN marks windows without data (equal here)
+    assert _nan_as_none(together.eval_histories[2]) == _nan_as_none(alone.eval_history)
     assert together.learner.q_table.table[1].abs().sum() > 0
     assert not torch.equal(together.learner.q_table.table[1], alone.learner.q_table.table)
 
@@ -181,3 +181,7 @@ def test_runs_log_as_one_aggregate(tmp_path):
     tags = acc.Tags()["scalars"]
     assert "train/captures_per_1000_steps" in tags and "train/dq_mean_std" in tags
     assert torch.load(tmp_path / "agg/qtable.pt")["table"].shape == (3, 2, 362, 4)
+
+
+def _nan_as_none(history: dict) -> dict:
+    return {k: [None if v != v else v for v in values] for k, values in history.items()}
