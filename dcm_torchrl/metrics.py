@@ -72,12 +72,10 @@ class TrainingMetrics:
         self._length *= keep
         share, dq = update_stats["share"], update_stats["dq"]  # [B, n]
         per_sample = torch.stack((share * dq, share * dq.abs(), share))  # [3, B, n]
+        self._dq[:, 0] += per_sample
         if self.phase_names:
             in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
-            self._dq[:, 0] += per_sample
             self._dq[:, 1:] += per_sample.unsqueeze(1) * in_phase  # [3, P, B, n]
-        else:
-            self._dq[:, 0] += per_sample
         self.steps += 1
 
     def pop_window(self) -> list[dict[str, float]]:

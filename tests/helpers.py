@@ -29,7 +29,6 @@ def place(env: MovingTargetEnv, position, target, waiting=None, step_count=None)
                 "waiting": waiting,
                 "step_count": steps,
             },
-            "next_spawn": None,
             "rng": env.rng.get_state(),
         }
     )
@@ -37,3 +36,26 @@ def place(env: MovingTargetEnv, position, target, waiting=None, step_count=None)
 
 def actions(*a, num_envs: int = 1) -> torch.Tensor:
     return torch.tensor([list(a)] * num_envs, dtype=torch.int64)
+
+
+def multirun(sweep_dir, *overrides: str) -> None:
+    """Runs ``python train.py -m <overrides>`` for real (a subprocess) into ``sweep_dir``."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            "-m",
+            *overrides,
+            "progress=false",
+            f"hydra.sweep.dir={sweep_dir}",
+        ],
+        cwd=root,
+        check=True,
+        timeout=600,
+        capture_output=True,
+    )

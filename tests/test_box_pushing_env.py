@@ -48,7 +48,6 @@ def place(env, position, box, found=None):
                 "found": found,
                 "step_count": torch.zeros(B, dtype=torch.int64),
             },
-            "next_spawn": None,
             "rng": env.rng.get_state(),
         }
     )

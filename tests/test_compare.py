@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import multirun
 
 from dcm_torchrl.stats import iqm, stratified_bootstrap_ci, trimmed_mean
 
@@ -17,24 +18,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_multirun_then_compare(tmp_path):
     sweep = tmp_path / "sweep"
-    subprocess.run(
-        [
-            sys.executable,
-            "train.py",
-            "-m",
-            "algo=dcm,iql",
-            "robots=1,2",
-            "seed=0,1",
-            "num_envs=4",
-            "total_steps=200",
-            "log_interval=50",
-            "progress=false",
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=ROOT,
-        check=True,
-        timeout=600,
-        capture_output=True,
+    multirun(
+        sweep,
+        "algo=dcm,iql",
+        "robots=1,2",
+        "seed=0,1",
+        "num_envs=4",
+        "total_steps=200",
+        "log_interval=50",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
     )
     summaries = sorted(sweep.rglob("summary.json"))
     assert len(summaries) == 8

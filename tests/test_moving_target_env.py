@@ -168,7 +168,8 @@ def test_reset_never_puts_target_on_a_robot():
         env.step_tensors(torch.zeros(5000, 8, dtype=torch.int64))
         env.reset_finished(torch.ones(5000, dtype=torch.bool))
     # Each robot's start cell is (close to) uniform over the 100 cells.
-    cells = env._next_spawn["position"][:, 0, 0] * 10 + env._next_spawn["position"][:, 0, 1]
+    spawn = env._fresh_state()["position"]  # the start states a reset now would use
+    cells = spawn[:, 0, 0] * 10 + spawn[:, 0, 1]
     assert torch.bincount(cells, minlength=100).min() > 20
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import multirun
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
@@ -165,24 +166,14 @@ def test_every_algorithm_on_every_env_through_train_py(tmp_path):
 
     algos, envs = ",".join(sorted(ALGO_CONFIGS)), ",".join(sorted(ENV_CONFIGS))
     sweep = tmp_path / "sweep"
-    subprocess.run(
-        [
-            sys.executable,
-            "train.py",
-            "-m",
-            f"algo={algos}",
-            f"env={envs}",
-            "robots=2",
-            "num_envs=2",
-            "total_steps=30",
-            "log_interval=10",
-            "progress=false",
-            f"hydra.sweep.dir={sweep}",
-        ],
-        cwd=ROOT,
-        check=True,
-        timeout=600,
-        capture_output=True,
+    multirun(
+        sweep,
+        f"algo={algos}",
+        f"env={envs}",
+        "robots=2",
+        "num_envs=2",
+        "total_steps=30",
+        "log_interval=10",
     )
     summaries = [json.loads(p.read_text()) for p in sweep.rglob("summary.json")]
     assert {(s["algo"], s["env"]) for s in summaries} == {

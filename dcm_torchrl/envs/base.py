@@ -259,11 +259,6 @@ class MultiRobotGridEnv(EnvBase):
             self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
         self._obs = None
 
-    @property
-    def _next_spawn(self) -> State:
-        """The start states a reset now would use (for inspection; drawn on demand)."""
-        return self._fresh_state()
-
     def phase_of(self, observation: torch.Tensor) -> torch.Tensor | None:
         """Phase index of each state ``[*B]`` (into :attr:`phase_names`, -1 for none), or None."""
         return None
@@ -365,7 +360,7 @@ class MultiRobotGridEnv(EnvBase):
         }
 
     def set_env_state(self, saved: dict) -> None:
-        """Restores :meth:`get_env_state`'s output (a ``"next_spawn"`` entry is ignored)."""
+        """Restores :meth:`get_env_state`'s output."""
         state = saved["state"]
         self._state = None if state is None else {k: v.to(self.device) for k, v in state.items()}
         self._obs = None
