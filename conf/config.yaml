@@ -17,6 +17,7 @@ runs: 1
 log_runs: separate
 total_steps: 20000
 device: cpu
+compile: false
 log_interval: 500
 eval_interval: 2000
 eval_steps: 1000
@@ -36,4 +37,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, log_interval, exists, device, eval_interval, eval_steps, eval_envs]
+        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, log_interval, exists, device, compile, eval_interval, eval_steps, eval_envs]

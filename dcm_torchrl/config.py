@@ -203,6 +203,7 @@ class TrainConfig:
     log_runs: str = "separate"  # runs > 1: separate (one run dir per seed) | aggregate (mean/std)
     total_steps: int = 20_000  # joint steps per environment
     device: str = "cpu"  # torch device: cpu, cuda, cuda:1, ...
+    compile: bool = False  # fuse the training step with torch.compile (see docs/performance.md)
     log_interval: int = 500  # steps per environment between TensorBoard points
     eval_interval: int = 2000  # steps between greedy evaluations (0: none)
     eval_steps: int = 1000  # joint steps of one greedy evaluation

@@ -52,7 +52,6 @@ class TrainingMetrics:
         # per (stat, group, env, robot): dq_sum, dq_abs_sum, entries; group 0 "all", then phases
         groups = 1 + len(self.phase_names)
         self._dq = torch.zeros(3, groups, num_envs, n_agents, device=device)  # [3, G, B, n]
-        self.steps = 0
 
     def record(
         self,
@@ -60,7 +59,11 @@ class TrainingMetrics:
         update_stats: dict[str, torch.Tensor],
         phase: torch.Tensor | None = None,
     ) -> None:
-        """Accumulates one step; ``phase [B, n]`` is the phase index of each robot's state."""
+        """Accumulates one step; ``phase [B, n]`` is the phase index of each robot's state.
+
+        Tensor work only (no host state changes), so that it can run inside a compiled step;
+        the caller counts the steps and passes them to :meth:`pop_window`.
+        """
         self._return += t.reward
         self._length += 1
         done = t.terminated | t.truncated  # [B]
@@ -76,10 +79,10 @@ class TrainingMetrics:
         if self.phase_names:
             in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
             self._dq[:, 1:] += per_sample.unsqueeze(1) * in_phase  # [3, P, B, n]
-        self.steps += 1
 
-    def pop_window(self) -> list[dict[str, float]]:
-        """Averages over the window since the last call, per run, then starts a new window."""
+    def pop_window(self, steps: int) -> list[dict[str, float]]:
+        """Averages over the ``steps`` joint steps recorded since the last call, per run, then
+        starts a new window."""
         R = self.n_runs
         episode = self._episode_sums.double().view(R, -1, 4)  # [R, E, 4]
         envs_per_run = episode.shape[1]
@@ -87,7 +90,7 @@ class TrainingMetrics:
         dq = self._dq.double()
         dq = dq.view(*dq.shape[:2], R, -1, dq.shape[-1]).sum(3)  # [3, G, R, n]
         dq = dq.permute(2, 0, 1, 3).tolist()  # [R][3][G][n]
-        steps = max(self.steps, 1)
+        steps = max(steps, 1)
         windows = []
         for r in range(R):
             successes, episodes, return_sum, length_sum = episode[r]
@@ -112,7 +115,6 @@ class TrainingMetrics:
             windows.append(out)
         self._episode_sums.zero_()
         self._dq.zero_()
-        self.steps = 0
         return windows
 
 

@@ -84,6 +84,22 @@ class CounterRNG:
         self.keys = keys  # [K]
         self.counter = int(counter)
 
+    # The counter lives twice: as a 0-dim tensor on the keys' device (the truth, which a
+    # compiled step reads and advances inside its graph) and as a host int mirror, from which
+    # eager code mixes the salt on the host with no tensor op. A compiled step cannot touch
+    # the int (its value would be baked into the graph and every step would recompile), so it
+    # drops the mirror; the next eager read restores it with one transfer.
+    @property
+    def counter(self) -> int:
+        if self._host is None:
+            self._host = int(self._counter.item())
+        return self._host
+
+    @counter.setter
+    def counter(self, value: int) -> None:
+        self._host = int(value)
+        self._counter = torch.tensor(self._host, dtype=torch.int64, device=self.keys.device)
+
     @classmethod
     def from_seeds(cls, seeds: list[int], per_run: int, offset: int = 0, device="cpu"):
         return cls(env_keys(seeds, per_run, offset, device))
@@ -93,7 +109,11 @@ class CounterRNG:
         return self.keys.device
 
     def advance(self, steps: int = 1) -> None:
-        self.counter += steps
+        self._counter.add_(steps)
+        if torch.compiler.is_compiling():
+            self._host = None
+        elif self._host is not None:
+            self._host += steps
 
     def _base(self, stream: int, counter: int | None) -> torch.Tensor:
         """Per-key offset of (key, counter, stream), ``[K, 1]``.
@@ -102,8 +122,12 @@ class CounterRNG:
         the single mix per element in :meth:`bits` then decorrelates everything (halving the
         integer ops per draw, which dominate the cost of a draw in eager mode).
         """
-        c = self.counter if counter is None else int(counter)
-        salt = mix32_int(mix32_int(c & MASK32) + (c >> 32) + stream * _GOLDEN)
+        if counter is None and torch.compiler.is_compiling():
+            c = self._counter  # the same mix on a tensor, fused into the compiled step
+            salt = mix32(mix32(c & MASK32) + (c >> 32) + stream * _GOLDEN)
+        else:
+            c = self.counter if counter is None else int(counter)
+            salt = mix32_int(mix32_int(c & MASK32) + (c >> 32) + stream * _GOLDEN)
         return (self.keys ^ salt).unsqueeze(-1)  # [K, 1]
 
     def bits(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:

@@ -130,6 +130,9 @@ class Trainer:
             eval_env.adopt_layout(self.env)
             self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
         self._reference_eval: list[dict[str, float]] | None = None
+        self._joint_step = self.joint_step
+        if cfg.compile:
+            self._joint_step = torch.compile(self.joint_step, fullgraph=True, dynamic=False)
 
     @property
     def history(self) -> dict[str, list[float]]:
@@ -143,8 +146,23 @@ class Trainer:
     # ------------------------------------------------------------------ the loop
     @torch.no_grad()
     def train_step(self):
-        """One joint step of every environment, with its update (no autograd, no host sync)."""
+        """One joint step of every environment, with its update (no autograd, no host sync).
+
+        The host's bookkeeping (step count, exploration schedule) happens here; the tensor work
+        is :meth:`joint_step`, compiled into fused kernels when ``compile=true``.
+        """
         self.learner.policy.set_step(self.step_count)
+        t = self._joint_step()
+        self.step_count += 1
+        return t
+
+    def joint_step(self):
+        """The tensor work of one training step, with no host state read or changed.
+
+        That contract is what lets ``torch.compile`` trace it as one graph that never
+        recompiles: every value that changes from step to step (the random streams' clocks,
+        the exploration parameter) is a device tensor.
+        """
         observation, _ = self.env.observation()  # [B, n]
         q = self.learner.q_table(observation)  # [B, n, A]
         action = self.learner.policy.sample(q)  # [B, n]
@@ -152,7 +170,6 @@ class Trainer:
         stats = self.learner.update.step(t)
         self.metrics.record(t, stats, self.env.phase_of(t.observation))
         self.env.reset_finished(t.terminated | t.truncated)
-        self.step_count += 1
         return t
 
     def train(
@@ -188,7 +205,7 @@ class Trainer:
                 window_steps += 1
                 if self.step_count % cfg.log_interval == 0 or self.step_count == cfg.total_steps:
                     now = time.perf_counter()
-                    self._log(writers, window_steps / max(now - window_start, 1e-9), progress)
+                    self._log(writers, window_steps, now - window_start, progress)
                     window_start, window_steps = now, 0
                 if self.evaluator is not None and (
                     self.step_count % cfg.eval_interval == 0 or self.step_count == cfg.total_steps
@@ -300,9 +317,10 @@ class Trainer:
                     stacklevel=2,
                 )
 
-    def _log(self, writers, steps_per_second: float, progress) -> None:
+    def _log(self, writers, window_steps: int, seconds: float, progress) -> None:
         self._check_finite()
-        windows = self.metrics.pop_window()
+        windows = self.metrics.pop_window(window_steps)
+        steps_per_second = window_steps / max(seconds, 1e-9)
         step = self.step_count
         for window, history in zip(windows, self.histories, strict=True):
             window["steps_per_second"] = steps_per_second

@@ -168,6 +168,20 @@ class _ActionSelector(TensorDictModuleBase):
         self.seeds = [int(s) for s in seeds]
         self.device = torch.device(device)
         self.rng = CounterRNG(torch.zeros(0, dtype=torch.int64, device=self.device))
+        self._value: float | None = None
+        self._value_t = torch.zeros((), device=self.device)
+
+    def _set_value(self, value: float) -> None:
+        """Sets the exploration parameter (temperature, epsilon) on the host and the device.
+
+        Sampling reads the 0-dim device tensor, so a compiled step sees every new value of a
+        schedule without recompiling; the host float is what users read, and spares the
+        in-place write when a value does not change.
+        """
+        value = float(value)
+        if value != self._value:
+            self._value = value
+            self._value_t.fill_(value)
 
     def generator_for(self, rows: int) -> CounterRNG:
         """The stream for a batch of ``rows`` environments (keys made when the size changes)."""
@@ -217,14 +231,22 @@ class BoltzmannPolicy(_ActionSelector):
             raise ValueError(f"temperature must be > 0, got {temperature}")
         super().__init__(**kwargs)
         self.schedule = schedule
-        self.temperature = float(temperature if schedule is None else schedule(0))
+        self.temperature = temperature if schedule is None else schedule(0)
+
+    @property
+    def temperature(self) -> float:
+        return self._value
+
+    @temperature.setter
+    def temperature(self, value: float) -> None:
+        self._set_value(value)
 
     def set_step(self, step: int) -> None:
         if self.schedule is not None:
             self.temperature = self.schedule(step)
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: boltzmann_sample(q, self.temperature, rng))
+        return self._draw(q, lambda rng: boltzmann_sample(q, self._value_t, rng))
 
 
 class EpsilonGreedyPolicy(_ActionSelector):
@@ -235,11 +257,19 @@ class EpsilonGreedyPolicy(_ActionSelector):
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         super().__init__(**kwargs)
         self.schedule = schedule
-        self.epsilon = float(epsilon if schedule is None else schedule(0))
+        self.epsilon = epsilon if schedule is None else schedule(0)
+
+    @property
+    def epsilon(self) -> float:
+        return self._value
+
+    @epsilon.setter
+    def epsilon(self, value: float) -> None:
+        self._set_value(value)
 
     def set_step(self, step: int) -> None:
         if self.schedule is not None:
             self.epsilon = self.schedule(step)
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self.epsilon, rng))
+        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self._value_t, rng))

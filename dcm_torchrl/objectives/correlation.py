@@ -5,6 +5,13 @@ DCM-MultiQ's target is ``y_i = R_i + gamma * sum_j f(i, j) V_j(s'_j)`` with ``f`
 ``f = I``. A correlation is an ``nn.Module`` so that a *dynamic* matrix (recomputed from the
 robots' positions every step) fits the same slot as a fixed one: ``forward(position [B, n, 2])``
 returns ``[n, n]`` (static) or ``[B, n, n]`` (dynamic).
+
+The loss never needs ``f`` itself, only its product with the robots' values, ``mix(x)_i =
+sum_j f(i, j) x_j``. Computing that from the matrix costs ``O(n^2)`` per environment; the
+matrices the paper and the baselines use (uniform, identity, self-weighted) all have the form
+``a I + b 11^T``, for which ``mix(x) = a x + b sum(x)`` costs ``O(n)``, which keeps the cost of an
+agent-step flat in ``n`` (the paper's scalability claim). :class:`StaticCorrelation` detects that
+form; any other matrix is applied as a matrix product.
 """
 
 from __future__ import annotations
@@ -51,12 +58,32 @@ def self_weighted(n: int, weight: float) -> torch.Tensor:
     return torch.full((n, n), off) + (weight - off) * torch.eye(n)
 
 
+def apply_matrix(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``sum_j f(i, j) x_j`` for ``f`` ``[n, n]`` or ``[B, n, n]`` and ``x`` ``[B, n]``."""
+    f = f.to(x.dtype)  # a float64 table (the theory checks) must not meet a float32 matrix
+    if f.ndim == 2:
+        return x @ f.T  # [B, n]
+    return (f @ x.unsqueeze(-1)).squeeze(-1)  # [B, n]
+
+
+def exchangeable_form(matrix: torch.Tensor) -> tuple[float, float] | None:
+    """``(a, b)`` with ``matrix == a I + b 11^T`` exactly, or None if it has no such form."""
+    n = matrix.shape[-1]
+    diagonal = matrix.diagonal()
+    off = matrix[~torch.eye(n, dtype=torch.bool, device=matrix.device)]
+    b = float(off[0]) if n > 1 else 0.0
+    if not (bool((diagonal == diagonal[0]).all()) and bool((off == b).all())):
+        return None
+    return float(diagonal[0]) - b, b
+
+
 class StaticCorrelation(nn.Module):
     """A fixed row-stochastic matrix, kept as a buffer (saved with the learner's state)."""
 
     def __init__(self, matrix: torch.Tensor):
         super().__init__()
         self.register_buffer("matrix", check_row_stochastic(matrix.float()))
+        self.form = exchangeable_form(self.matrix)  # (a, b) of a I + b 11^T, or None
 
     @property
     def n_agents(self) -> int:
@@ -64,6 +91,16 @@ class StaticCorrelation(nn.Module):
 
     def forward(self, position: torch.Tensor | None = None) -> torch.Tensor:
         return self.matrix  # [n, n]
+
+    def mix(self, x: torch.Tensor, position: torch.Tensor | None = None) -> torch.Tensor:
+        """``sum_j f(i, j) x_j`` ``[B, n]``; ``O(n)`` for ``f = a I + b 11^T``."""
+        if self.form is None:
+            return apply_matrix(self.matrix, x)
+        a, b = self.form
+        out = x if a == 1.0 else a * x
+        if b == 0.0:  # identity: skip the sum, so that a diverged robot does not spread NaN
+            return out
+        return out + b * x.sum(-1, keepdim=True)  # [B, n]
 
 
 def neighbors(position: torch.Tensor, radius: float) -> torch.Tensor:
@@ -95,6 +132,9 @@ class NeighborCorrelation(nn.Module):
         if position is None:
             raise ValueError("the neighbors correlation needs the robots' positions")
         return neighbors(position, self.radius)  # [B, n, n]
+
+    def mix(self, x: torch.Tensor, position: torch.Tensor | None = None) -> torch.Tensor:
+        return apply_matrix(self(position), x)  # [B, n]
 
 
 #: Registry: config name -> builder ``(n_agents, **options) -> Correlation``.

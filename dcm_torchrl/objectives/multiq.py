@@ -194,11 +194,15 @@ class MultiQLoss(MultiRobotTDLoss):
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
         next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
-        f = self.correlation(next_position)  # [n, n] or [B, n, n]
-        if self.waiting == "excluded":
-            f = f * acting.unsqueeze(-2)  # drop columns of waiting robots, [B, n, n]
-            f = f / f.sum(-1, keepdim=True).clamp_min(torch.finfo(f.dtype).tiny)
-        mixed = (f * next_value.unsqueeze(-2)).sum(-1)  # sum_j f(i,j) V_j, [B, n]
+        mix = self.correlation.mix  # x -> sum_j f(i, j) x_j, [B, n]
+        if self.waiting == "excluded":  # each row of f renormalised over the acting robots
+            weight = acting.to(next_value.dtype)  # [B, n]
+            tiny = torch.finfo(weight.dtype).tiny
+            mixed = mix(weight * next_value, next_position) / mix(weight, next_position).clamp_min(
+                tiny
+            )
+        else:
+            mixed = mix(next_value, next_position)  # sum_j f(i,j) V_j, [B, n]
         not_done = (~terminated).unsqueeze(-1).to(reward.dtype)  # [B, 1]
         target = reward + self.gamma * not_done * mixed  # y_i, [B, n]
         return target - q_taken, update

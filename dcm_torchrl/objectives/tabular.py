@@ -52,7 +52,7 @@ class TabularQUpdate:
         size = table.table.numel()
         # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts).
         self._counts = torch.zeros(size, dtype=table.table.dtype, device=table.table.device)
-        self._sums = torch.zeros_like(self._counts) if beta is not None else None  # scratch
+        self._sums = torch.zeros_like(self._counts)  # scratch (hysteresis only)
 
     def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Index of ``(run, robot, s, a)`` in the flattened table, ``[B, n]``."""
@@ -77,23 +77,85 @@ class TabularQUpdate:
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
-        index = index.reshape(-1)  # [B*n]
-        weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
-
-        flat_delta = delta.reshape(-1)  # [B*n]
-        self._counts.index_add_(0, index, weight)
-        share = weight / self._counts[index].clamp_min(1.0)  # 1/count(entry) per updated sample
-        self._counts.index_fill_(0, index, 0.0)
-        if self.beta is None:
-            rate = self.alpha
-        else:  # the sign of the entry's mean TD error picks its rate
-            self._sums.index_add_(0, index, flat_delta * share)
-            rate = torch.full_like(flat_delta, self.alpha)  # [B*n], exact in the table's dtype
-            rate.masked_fill_(self._sums[index] < 0, self.beta)
-            self._sums.index_fill_(0, index, 0.0)
-        flat_table.index_add_(0, index, rate * flat_delta * share)
-
-        # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
-        # (1/count) counts every distinct entry once in the statistics.
-        dq = flat_table[index] - q_taken.reshape(-1)  # new minus old value of each sample's entry
+        flat_delta, weight = delta.reshape(-1), update.reshape(-1).to(delta.dtype)  # [B*n]
+        # Eager calls the scatter directly; a compiled step calls it as an opaque custom op,
+        # because inductor's scatter-add (a compare-and-swap loop per element on CPU) is several
+        # times slower than ATen's index_add_, while everything around it fuses well.
+        scatter = _scatter_mean_op if torch.compiler.is_compiling() else _scatter_mean
+        dq, share = scatter(
+            flat_table,
+            self._counts,
+            self._sums,
+            index.reshape(-1),
+            q_taken.reshape(-1),
+            flat_delta,
+            weight,
+            self.alpha,
+            self.beta,
+        )  # [B*n] each
         return {"dq": dq.view_as(delta), "share": share.view_as(delta)}  # [B, n] each
+
+
+def _scatter_mean(
+    flat_table: torch.Tensor,
+    counts: torch.Tensor,
+    sums: torch.Tensor,
+    index: torch.Tensor,
+    q_old: torch.Tensor,
+    delta: torch.Tensor,
+    weight: torch.Tensor,
+    alpha: float,
+    beta: float | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``Q[e] += rate(e) * mean(delta over the samples of entry e)`` for every hit entry ``e``.
+
+    ``flat_table``: the flattened table (updated in place); ``counts``, ``sums``: zeroed
+    scratch of the same size, left zeroed. ``index``, ``q_old``, ``delta``, ``weight`` ``[N]``:
+    each sample's entry, its value before the step, TD error and 1 (0: the sample does not
+    update). Returns ``(dq, share)``
+    ``[N]``: the change of each sample's entry and ``weight / count(entry)``.
+    """
+    counts.index_add_(0, index, weight)
+    share = weight / counts[index].clamp_min(1.0)  # 1/count(entry) per updated sample
+    _clear(counts, index)
+    if beta is None:
+        rate = alpha
+    else:  # the sign of the entry's mean TD error picks its rate
+        sums.index_add_(0, index, delta * share)
+        rate = torch.full_like(delta, alpha)  # [N], exact in the table's dtype
+        rate.masked_fill_(sums[index] < 0, beta)
+        _clear(sums, index)
+    flat_table.index_add_(0, index, rate * delta * share)
+    # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
+    # (1/count) counts every distinct entry once in the statistics.
+    return flat_table[index] - q_old, share
+
+
+def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:
+    """Zeroes the scratch entries at ``index``: all of them when that is cheaper (small table)."""
+    if scratch.numel() <= 8 * index.numel():
+        scratch.zero_()
+    else:
+        scratch.index_fill_(0, index, 0.0)
+
+
+@torch.library.custom_op(
+    "dcm_torchrl::scatter_mean_", mutates_args=("flat_table", "counts", "sums")
+)
+def _scatter_mean_op(
+    flat_table: torch.Tensor,
+    counts: torch.Tensor,
+    sums: torch.Tensor,
+    index: torch.Tensor,
+    q_old: torch.Tensor,
+    delta: torch.Tensor,
+    weight: torch.Tensor,
+    alpha: float,
+    beta: float | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    return _scatter_mean(flat_table, counts, sums, index, q_old, delta, weight, alpha, beta)
+
+
+@_scatter_mean_op.register_fake
+def _(flat_table, counts, sums, index, q_old, delta, weight, alpha, beta):
+    return torch.empty_like(delta), torch.empty_like(delta)
