@@ -131,6 +131,7 @@ class Trainer:
             self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
         self._reference_eval: list[dict[str, float]] | None = None
         self._joint_step = self.joint_step
+        self.learner.policy.generator_for(self.env.num_envs)  # its keys, before any tracing
         if cfg.compile:
             self._joint_step = torch.compile(self.joint_step, fullgraph=True, dynamic=False)
 

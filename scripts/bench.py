@@ -10,7 +10,13 @@ each a superset of the previous one, so that their differences say where time go
 
 1. ``env``: ``env.step_tensors`` + ``env.reset_finished`` with precomputed random actions;
 2. ``act``: as 1, with the actions chosen from the Q tables (``QTable`` + ``BoltzmannPolicy``);
-3. ``train``: ``Trainer.train_step()``: as 2, plus the tabular update and the metrics.
+3. ``train``: ``Trainer.train_step()``: as 2, plus the tabular update and the metrics;
+4. ``compiled`` (with ``--compile``): ``train`` with ``compile=true``, the step fused by
+   ``torch.compile`` (each configuration compiles once, ~40 s on a 2-core CPU, not timed).
+
+Two ways to batch are timed: the **shared** learner (``B`` environments feed one set of
+tables) and, with ``--runs``, **independent runs** (``runs=B``, one environment and one
+``[n, S, A]`` table each, the paper's single-environment learner ``B`` times over).
 
 Two references, written plainly below and not imported from the package, tell whether the
 package's numbers are good: (a) a raw-torch batched loop of the same moving-target rules with
@@ -27,6 +33,7 @@ number, with the machine) and ``bench.md`` (the tables printed here) into ``--ou
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import math
 import os
@@ -47,6 +54,7 @@ from dcm_torchrl.trainer import Trainer
 
 ENV_CONFIGS = {"moving_target": MovingTargetConfig, "box_pushing": BoxPushingConfig}
 LEVELS = ("env", "act", "train")
+COMPILED = "compiled"
 #: Distinct precomputed action tensors cycled through by the ``env`` level (avoids one giant
 #: ``[steps, B, n]`` tensor at large B while not replaying one action forever).
 ACTION_POOL = 8
@@ -420,17 +428,24 @@ def record(results: list, name: str, env: str, level: str, B: int, n: int, m: di
 
 
 # ============================================================================ the runs
-def bench_package(env_name, B, n, args, device, results) -> None:
-    """The three levels on one Trainer (levels 1-2 reuse its env, table and policy)."""
+def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> None:
+    """The three levels on one Trainer (levels 1-2 reuse its env, table and policy).
+
+    ``runs``: ``B`` independent runs of one environment each (impl ``"runs"``) instead of
+    ``B`` environments sharing one learner (impl ``"package"``).
+    """
     cfg = TrainConfig(
         env=ENV_CONFIGS[env_name](),
         algo=DCMConfig(),
         robots=n,
-        num_envs=B,
+        num_envs=1 if runs else B,
+        runs=B if runs else 1,
         seed=0,
         device=str(device),
         progress=False,
+        eval_interval=0,
     )
+    impl = "runs" if runs else "package"
     reset_peak(device)
     trainer = Trainer(cfg)
     env, learner = trainer.env, trainer.learner
@@ -455,7 +470,14 @@ def bench_package(env_name, B, n, args, device, results) -> None:
     timing = {"seconds": args.seconds, "repeats": args.repeats, "device": device}
     for level, step in zip(LEVELS, (env_only, with_action, train), strict=True):
         m = measure(step, **timing)
-        record(results, "package", env_name, level, B, n, m, peak_memory_mb(device))
+        record(results, impl, env_name, level, B, n, m, peak_memory_mb(device))
+    if args.compile:
+        del trainer, env, learner
+        reset_peak(device)
+        compiled = Trainer(dataclasses.replace(cfg, compile=True))
+        compiled.train_step()  # compiles (not timed)
+        m = measure(lambda i: compiled.train_step(), **timing)
+        record(results, impl, env_name, COMPILED, B, n, m, peak_memory_mb(device))
 
 
 def bench_torchrl(env_name, B, n, args, device, results) -> None:
@@ -529,8 +551,9 @@ def ratios(results: list) -> list[dict]:
         if r["impl"] != "package":
             continue
         key = (r["env"], r["level"], r["B"], r["n"])
-        raw = by_key.get(("raw_torch", *key))
-        py = by_key.get(("python", r["env"], r["level"], 1, r["n"]))
+        ref_level = "train" if r["level"] == COMPILED else r["level"]  # same work, fused
+        raw = by_key.get(("raw_torch", r["env"], ref_level, r["B"], r["n"]))
+        py = by_key.get(("python", r["env"], ref_level, 1, r["n"]))
         tl = by_key.get(("torchrl", *key))
         out.append(
             {
@@ -623,33 +646,37 @@ def format_report(data: dict) -> str:
         )
     out.append("")
     pkg = [r for r in res if r["impl"] == "package" and r["level"] == "train"]
+    levels = LEVELS + ((COMPILED,) if any(r["level"] == COMPILED for r in res) else ())
 
     out += [
         "### Package throughput (agent-steps/s, median)",
         "",
         "`env`: step_tensors + reset_finished, random actions; `act`: + Q lookup and Boltzmann; "
-        "`train`: Trainer.train_step(). ns/agent-step is of `train`.",
+        "`train`: Trainer.train_step()"
+        + ("; `compiled`: the same with compile=true" if COMPILED in levels else "")
+        + ". ns/agent-step is of the last level.",
         "",
     ]
     rows = []
     for r in pkg:
         k = (r["env"], r["B"], r["n"])
+        cells = [get.get(("package", k[0], lv, k[1], k[2])) for lv in levels]
+        last = [c for c in cells if c][-1]
         rows.append(
             [
                 r["env"],
                 str(r["B"]),
                 str(r["n"]),
-                *(
-                    fmt_rate(get[("package", k[0], lv, k[1], k[2])]["agent_steps_per_s"])
-                    for lv in LEVELS
-                ),
-                f"{r['ns_per_agent_step']:,.0f}",
-                f"{r['peak_mem_mb']:.0f}",
+                *(fmt_rate(c["agent_steps_per_s"]) if c else "-" for c in cells),
+                f"{last['ns_per_agent_step']:,.0f}",
+                f"{last['peak_mem_mb']:.0f}",
             ]
         )
     out += [
         _table(
-            ["env", "B", "n", "env", "act", "train", "ns/agent-step", "peak MB"], rows, "lrrrrrrr"
+            ["env", "B", "n", *levels, "ns/agent-step", "peak MB"],
+            rows,
+            "lrr" + "r" * (len(levels) + 2),
         ),
         "",
     ]
@@ -667,7 +694,10 @@ def format_report(data: dict) -> str:
                 str(B),
                 str(n),
                 fmt_rate(raw["agent_steps_per_s"]),
-                *(fmt_ratio(rat[("moving_target", lv, B, n)]["vs_raw_torch"]) for lv in LEVELS),
+                *(
+                    fmt_ratio(rat.get(("moving_target", lv, B, n), {}).get("vs_raw_torch"))
+                    for lv in levels
+                ),
             ]
         )
     if raw_rows:
@@ -675,10 +705,12 @@ def format_report(data: dict) -> str:
             "### Against reference (a), raw batched torch (moving target)",
             "",
             "Package throughput / reference throughput at the same B and n, per level "
-            "(> 1: the package is faster).",
+            "(> 1: the package is faster); `compiled` is compared with the raw `train`.",
             "",
             _table(
-                ["B", "n", "raw train agent-steps/s", "env", "act", "train"], raw_rows, "rrrrrr"
+                ["B", "n", "raw train agent-steps/s", *levels],
+                raw_rows,
+                "rrr" + "r" * len(levels),
             ),
             "",
         ]
@@ -731,20 +763,53 @@ def format_report(data: dict) -> str:
         ns = sorted({r["n"] for r in pkg if r["env"] == env_name})
         if not Bs:
             continue
-        rows = []
-        for B in Bs:
-            cells = [str(B)]
-            for n in ns:
-                r = get.get(("package", env_name, "train", B, n))
-                cells.append(f"{r['ns_per_agent_step']:,.0f}" if r else "-")
-            rows.append(cells)
+        for level in ("train", COMPILED) if COMPILED in levels else ("train",):
+            rows = []
+            for B in Bs:
+                cells = [str(B)]
+                for n in ns:
+                    r = get.get(("package", env_name, level, B, n))
+                    cells.append(f"{r['ns_per_agent_step']:,.0f}" if r else "-")
+                rows.append(cells)
+            out += [
+                f"### Cost per agent-step, ns, `{level}` ({env_name}): rows B, columns n",
+                "",
+                "Flat along a row means the cost is linear in n; falling down a column is the "
+                "per-step overhead being amortised over more environments.",
+                "",
+                _table(["B \\ n", *(f"n={n}" for n in ns)], rows, "r" * (len(ns) + 1)),
+                "",
+            ]
+
+    run_rows = []
+    for r in res:
+        if r["impl"] != "runs" or r["level"] not in ("train", COMPILED):
+            continue
+        shared = get.get(("package", r["env"], r["level"], r["B"], r["n"]))
+        run_rows.append(
+            [
+                r["env"],
+                r["level"],
+                str(r["B"]),
+                str(r["n"]),
+                fmt_rate(shared["agent_steps_per_s"]) if shared else "-",
+                fmt_rate(r["agent_steps_per_s"]),
+                fmt_ratio(r["agent_steps_per_s"] / shared["agent_steps_per_s"]) if shared else "-",
+                f"{r['peak_mem_mb']:.0f}",
+            ]
+        )
+    if run_rows:
         out += [
-            f"### Cost per agent-step, ns, `train` ({env_name}): rows B, columns n",
+            "### Independent runs vs the shared learner (agent-steps/s)",
             "",
-            "Flat along a row means the cost is linear in n; falling down a column is the "
-            "per-step overhead being amortised over more environments.",
+            "`runs`: B independent runs of one environment each (`runs=B num_envs=1`, "
+            "B tables); `shared`: B environments feeding one table (`num_envs=B`).",
             "",
-            _table(["B \\ n", *(f"n={n}" for n in ns)], rows, "r" * (len(ns) + 1)),
+            _table(
+                ["env", "level", "B", "n", "shared", "runs", "runs / shared", "peak MB"],
+                run_rows,
+                "llrrrrrr",
+            ),
             "",
         ]
 
@@ -803,6 +868,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--no-references", action="store_true", help="skip the raw-torch and Python references"
     )
+    parser.add_argument(
+        "--compile", action="store_true", help="also time train with compile=true (slow: compiles)"
+    )
+    parser.add_argument(
+        "--runs",
+        action="store_true",
+        help="also time independent runs (runs=B, one env each) next to the shared learner",
+    )
     args = parser.parse_args(argv)
     preset = QUICK if args.quick else FULL
     for key, value in preset.items():
@@ -844,6 +917,8 @@ def main(argv=None) -> int:
         for B in args.batch:
             for n in args.robots:
                 bench_package(env_name, B, n, args, device, results)
+                if args.runs:
+                    bench_package(env_name, B, n, args, device, results, runs=True)
         for B in args.torchrl_batch:
             bench_torchrl(env_name, B, torchrl_n, args, device, results)
     if not args.no_references:
@@ -864,6 +939,8 @@ def main(argv=None) -> int:
             "repeats": args.repeats,
             "seconds": args.seconds,
             "quick": args.quick,
+            "compile": args.compile,
+            "runs": args.runs,
             "device": str(device),
             "argv": sys.argv[1:] if argv is None else list(argv),
         },

@@ -293,3 +293,25 @@ def test_float64_tables_update_exactly():
     update.step(t._replace(reward=t.reward.double()))
     assert table.table.dtype == torch.float64
     assert table.table[0, 0].tolist() == [5.0, 10.0 - 0.1 * 10.0]  # beta exactly 0.1
+
+
+@pytest.mark.parametrize("beta", [None, 0.1])
+def test_one_env_per_run_shortcut_gives_the_general_rule_exactly(beta):
+    """With one sample per (run, robot) row no entry repeats; the shortcut must not change a bit."""
+    from dcm_torchrl.objectives.tabular import _scatter_mean, _step_unique
+
+    g = torch.Generator().manual_seed(0)
+    size, N = 64, 16
+    index = torch.randperm(size, generator=g)[:N]  # distinct entries
+    table = torch.randn(size, generator=g)
+    delta = torch.randn(N, generator=g) * 10
+    weight = (torch.rand(N, generator=g) < 0.7).float()
+    general, short = table.clone(), table.clone()
+    counts, sums = torch.zeros(size), torch.zeros(size)
+    dq_a, share_a = _scatter_mean(
+        general, counts, sums, index, table[index], delta, weight, 0.3, beta
+    )
+    dq_b, share_b = _step_unique(short, index, table[index], delta, weight, 0.3, beta)
+    assert torch.equal(general, short)
+    assert torch.equal(dq_a, dq_b) and torch.equal(share_a, share_b)
+    assert counts.abs().sum() == 0 and sums.abs().sum() == 0  # scratch left zeroed

@@ -120,7 +120,10 @@ def test_ctrl_c_keeps_finished_work(tmp_path):
         "progress=false",
         f"hydra.run.dir={run_dir}",
     ]
-    proc = subprocess.Popen(cmd, cwd=ROOT)
+    # A shell's background job inherits SIGINT ignored, and Python then installs no handler;
+    # restore the default so that this test also works under `pytest &`.
+    restore = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    proc = subprocess.Popen(cmd, cwd=ROOT, preexec_fn=restore)
     deadline = time.time() + 120
     while not list(run_dir.glob("events.out.tfevents.*")) and time.time() < deadline:
         time.sleep(0.2)

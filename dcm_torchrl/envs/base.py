@@ -257,7 +257,9 @@ class MultiRobotGridEnv(EnvBase):
             self.rng.advance()
         else:
             self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
-        self._obs = None
+        # Observed now, not lazily: the cache is then a tensor at the start of every step,
+        # which a compiled step relies on (a None there would be a different graph).
+        self._obs = self._observe(self._state)
 
     def phase_of(self, observation: torch.Tensor) -> torch.Tensor | None:
         """Phase index of each state ``[*B]`` (into :attr:`phase_names`, -1 for none), or None."""

@@ -52,7 +52,7 @@ class TabularQUpdate:
         size = table.table.numel()
         # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts).
         self._counts = torch.zeros(size, dtype=table.table.dtype, device=table.table.device)
-        self._sums = torch.zeros_like(self._counts)  # scratch (hysteresis only)
+        self._sums = torch.zeros_like(self._counts) if beta is not None else self._counts[:0]
 
     def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Index of ``(run, robot, s, a)`` in the flattened table, ``[B, n]``."""
@@ -81,6 +81,17 @@ class TabularQUpdate:
         # Eager calls the scatter directly; a compiled step calls it as an opaque custom op,
         # because inductor's scatter-add (a compare-and-swap loop per element on CPU) is several
         # times slower than ATen's index_add_, while everything around it fuses well.
+        if t.observation.shape[0] == self.table.n_runs:  # one env per run: no duplicates
+            dq, share = _step_unique(
+                flat_table,
+                index.reshape(-1),
+                q_taken.reshape(-1),
+                flat_delta,
+                weight,
+                self.alpha,
+                self.beta,
+            )  # [B*n] each
+            return {"dq": dq.view_as(delta), "share": share.view_as(delta)}
         scatter = _scatter_mean_op if torch.compiler.is_compiling() else _scatter_mean
         dq, share = scatter(
             flat_table,
@@ -129,6 +140,27 @@ def _scatter_mean(
     # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
     # (1/count) counts every distinct entry once in the statistics.
     return flat_table[index] - q_old, share
+
+
+def _step_unique(
+    flat_table: torch.Tensor,
+    index: torch.Tensor,
+    q_old: torch.Tensor,
+    delta: torch.Tensor,
+    weight: torch.Tensor,
+    alpha: float,
+    beta: float | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_scatter_mean` when every sample has an entry of its own (one env per run).
+
+    Each ``(run, robot)`` row then holds exactly one sample, so the mean over an entry's
+    samples is the sample itself: no counting, no scratch memory, and a plain store instead of
+    a scatter-add (which a compiled step fuses). Same numbers as the general rule.
+    """
+    rate = alpha if beta is None else torch.full_like(delta, alpha).masked_fill_(delta < 0, beta)
+    new = q_old + rate * delta * weight  # [N]
+    flat_table.index_put_((index,), new)
+    return new - q_old, weight
 
 
 def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:

@@ -1,0 +1,67 @@
+"""``compile=true``: the fused training step must train exactly like the eager one.
+
+The eager step is the reference. Each case compiles once (tens of seconds on a small CPU), so
+there are two: the shared learner with duplicate entries (the custom scatter op) on the moving
+target, and one environment per run (the in-graph store) on box pushing with an annealed
+epsilon, which also checks that a changing exploration value does not recompile.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch._dynamo
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from dcm_torchrl.train import CONFIG_DIR
+from dcm_torchrl.trainer import Trainer
+
+
+def config(*overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return OmegaConf.to_object(compose("config", overrides=["progress=false", *overrides]))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["env=moving_target", "robots=3", "num_envs=8", "runs=2", "algo=dcm"],
+        [
+            "env=box_pushing",
+            "robots=2",
+            "num_envs=1",
+            "runs=3",
+            "algo=hysteretic",
+            "algo.exploration=epsilon_greedy",
+            "algo.epsilon=1.0",
+            "algo.epsilon_final=0.05",
+            "algo.anneal_steps=40",
+        ],
+    ],
+)
+def test_compiled_step_trains_exactly_like_the_eager_step(overrides):
+    common = [*overrides, "total_steps=60", "log_interval=20", "eval_interval=0"]
+    eager = Trainer(config(*common))
+    torch._dynamo.reset()
+    compiled = Trainer(config(*common, "compile=true"))
+    eager.train()
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        compiled.train()
+    assert torch.equal(compiled.learner.q_table.table, eager.learner.q_table.table)
+    assert compiled.learner.q_table.table.abs().sum() > 0
+    for key, value in eager.env.state.items():
+        assert torch.equal(compiled.env.state[key], value), key
+    assert compiled.env.rng.counter == eager.env.rng.counter
+    assert compiled.learner.policy.rng.counter == eager.learner.policy.rng.counter
+    perf = ("steps_per_second", "agent_steps_per_second")
+    assert _curves(compiled.history, perf) == _curves(eager.history, perf)
+
+
+def _curves(history, leave_out):
+    """The learning curves, NaN (a window without data) as None so that equal means equal."""
+    return {
+        k: [None if v != v else v for v in values]
+        for k, values in history.items()
+        if k not in leave_out
+    }
