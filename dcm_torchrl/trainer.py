@@ -308,7 +308,9 @@ class Trainer:
         curves show what a diverged learner does, and the summary says when it happened.
         """
         table = self.learner.q_table.table.detach()
-        finite = torch.isfinite(table).flatten(start_dim=table.dim() - 3).all(-1)  # [R] or []
+        # The sum of a run's table is finite iff every entry is (NaN and inf propagate; only
+        # entries near 1e34, themselves a divergence, could overflow it): one pass, no mask.
+        finite = table.flatten(start_dim=table.dim() - 3).sum(-1).isfinite()  # [R] or []
         for run, ok in enumerate(finite.reshape(-1).tolist()):
             if not ok and self.diverged_at[run] is None:
                 self.diverged_at[run] = self.step_count
