@@ -51,6 +51,7 @@ def test_smallest_run_writes_json_and_markdown(tmp_path):
         "1",
         "--seconds",
         "0.01",
+        "--runs",
         "--out",
         str(out),
     ]
@@ -70,6 +71,7 @@ def test_smallest_run_writes_json_and_markdown(tmp_path):
         for level in bench.LEVELS:
             assert ("package", env, level) in seen
         assert ("torchrl", env, "env") in seen
+        assert ("runs", env, "train") in seen  # independent runs, runs=B num_envs=1
     for level in bench.LEVELS:
         assert ("raw_torch", "moving_target", level) in seen
         assert ("python", "moving_target", level) in seen
@@ -77,11 +79,13 @@ def test_smallest_run_writes_json_and_markdown(tmp_path):
         for key in ("agent_steps_per_s", "ns_per_agent_step", "steps_per_s", "peak_mem_mb"):
             assert r[key] > 0, (r["impl"], r["env"], r["level"], key)
         assert r["iters"] >= 1 and len(r["times_s"]) == 1
+    assert data["settings"]["runs"] and not data["settings"]["compile"]
     mt = [r for r in data["ratios"] if r["env"] == "moving_target"]
     assert len(mt) == 3 and all(r["vs_raw_torch"] > 0 and r["vs_python"] > 0 for r in mt)
     assert all(r["vs_raw_torch"] is None for r in data["ratios"] if r["env"] == "box_pushing")
     md = (out / "bench.md").read_text()
     assert "| moving_target | 4 | 2 |" in md and "step_and_maybe_reset" in md
+    assert "| moving_target | train | 4 | 2 |" in md  # the independent-runs table
 
 
 # ------------------------------------------------------------------ the references' rules

@@ -277,7 +277,17 @@ class MultiRobotGridEnv(EnvBase):
         return self._transition(action)
 
     def reset_finished(self, done: torch.Tensor) -> None:
-        """Partial reset of the environments where ``done [B]`` is True, without a sync."""
+        """Partial reset of the environments where ``done [B]`` is True, without a sync.
+
+        Eager on CPU, a step in which nothing is done skips the reset: reading ``done.any()``
+        there is no device sync and costs far less than drawing a start state for every
+        environment. It changes no number, because start states depend only on the clock. On
+        CUDA that read would be a sync, and in a compiled step a graph break, so both always
+        reset "where done".
+        """
+        eager_cpu = self.device.type == "cpu" and not torch.compiler.is_compiling()
+        if eager_cpu and not bool(done.any()):
+            return
         self._reset_where(done)
 
     def observation(self) -> tuple[torch.Tensor, torch.Tensor]:
