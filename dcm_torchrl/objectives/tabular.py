@@ -171,21 +171,10 @@ def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:
         scratch.index_fill_(0, index, 0.0)
 
 
-@torch.library.custom_op(
-    "dcm_torchrl::scatter_mean_", mutates_args=("flat_table", "counts", "sums")
+# The same function, registered as an op with a fixed schema that inductor calls as a black box.
+_scatter_mean_op = torch.library.custom_op(
+    "dcm_torchrl::scatter_mean_", _scatter_mean, mutates_args=("flat_table", "counts", "sums")
 )
-def _scatter_mean_op(
-    flat_table: torch.Tensor,
-    counts: torch.Tensor,
-    sums: torch.Tensor,
-    index: torch.Tensor,
-    q_old: torch.Tensor,
-    delta: torch.Tensor,
-    weight: torch.Tensor,
-    alpha: float,
-    beta: float | None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    return _scatter_mean(flat_table, counts, sums, index, q_old, delta, weight, alpha, beta)
 
 
 @_scatter_mean_op.register_fake
