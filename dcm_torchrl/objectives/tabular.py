@@ -77,33 +77,18 @@ class TabularQUpdate:
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
-        flat_delta, weight = delta.reshape(-1), update.reshape(-1).to(delta.dtype)  # [B*n]
-        # Eager calls the scatter directly; a compiled step calls it as an opaque custom op,
-        # because inductor's scatter-add (a compare-and-swap loop per element on CPU) is several
-        # times slower than ATen's index_add_, while everything around it fuses well.
-        if t.observation.shape[0] == self.table.n_runs:  # one env per run: no duplicates
-            dq, share = _step_unique(
-                flat_table,
-                index.reshape(-1),
-                q_taken.reshape(-1),
-                flat_delta,
-                weight,
-                self.alpha,
-                self.beta,
+        weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
+        samples = (index.reshape(-1), q_taken.reshape(-1), delta.reshape(-1), weight)  # [B*n]
+        if t.observation.shape[0] == self.table.n_runs:  # one env per run: no entry repeats
+            dq, share = _step_unique(flat_table, *samples, self.alpha, self.beta)
+        else:
+            # Eager calls the scatter directly; a compiled step calls it as an opaque custom
+            # op, because inductor's scatter-add (a compare-and-swap loop per element on CPU)
+            # is several times slower than ATen's index_add_, while all around it fuses well.
+            scatter = _scatter_mean_op if torch.compiler.is_compiling() else _scatter_mean
+            dq, share = scatter(
+                flat_table, self._counts, self._sums, *samples, self.alpha, self.beta
             )  # [B*n] each
-            return {"dq": dq.view_as(delta), "share": share.view_as(delta)}
-        scatter = _scatter_mean_op if torch.compiler.is_compiling() else _scatter_mean
-        dq, share = scatter(
-            flat_table,
-            self._counts,
-            self._sums,
-            index.reshape(-1),
-            q_taken.reshape(-1),
-            flat_delta,
-            weight,
-            self.alpha,
-            self.beta,
-        )  # [B*n] each
         return {"dq": dq.view_as(delta), "share": share.view_as(delta)}  # [B, n] each
 
 
