@@ -96,7 +96,12 @@ def _tabular_learner(
     return Learner(
         q_table=q_table,
         loss=loss,
-        update=TabularQUpdate(loss, alpha=cfg.alpha if alpha is None else alpha, beta=beta),
+        update=TabularQUpdate(
+            loss,
+            alpha=cfg.alpha if alpha is None else alpha,
+            beta=beta,
+            duplicates=env.envs_per_run > 1,
+        ),
         policy=make_policy(cfg, seed, env.device),
     )
 

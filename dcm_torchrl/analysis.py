@@ -445,7 +445,14 @@ def self_loop_learner(cfg, n: int, matrix=None, dtype: torch.dtype = DTYPE):
     """
     from dcm_torchrl.algorithms import build_learner
 
-    env = SimpleNamespace(n_robots=n, n_runs=1, n_states=1, n_actions=1, device=torch.device("cpu"))
+    env = SimpleNamespace(
+        n_robots=n,
+        n_runs=1,
+        envs_per_run=2,  # the checks may step several copies of a transition at once
+        n_states=1,
+        n_actions=1,
+        device=torch.device("cpu"),
+    )
     with default_dtype(dtype):  # the table and the update's scratch buffers follow it
         learner = build_learner(cfg, env, seed=0)
     if matrix is not None:

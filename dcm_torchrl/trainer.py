@@ -131,8 +131,14 @@ class Trainer:
             self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
         self._reference_eval: list[dict[str, float]] | None = None
         self._joint_step = self.joint_step
+        self._window_steps = 0  # steps recorded in the metrics since the last window
         self.learner.policy.generator_for(self.env.num_envs)  # its keys, before any tracing
         if cfg.compile:
+            # Every Trainer shares the code of joint_step, and Dynamo allows a code object only
+            # 8 compiled versions; start this Trainer's count afresh (an older Trainer still in
+            # use then compiles its version again, once), so that a sweep of many compiled
+            # configurations in one process does not hit the limit.
+            torch._dynamo.reset_code(Trainer.joint_step.__code__)
             self._joint_step = torch.compile(self.joint_step, fullgraph=True, dynamic=False)
 
     @property
@@ -155,6 +161,7 @@ class Trainer:
         self.learner.policy.set_step(self.step_count)
         t = self._joint_step()
         self.step_count += 1
+        self._window_steps += 1
         return t
 
     def joint_step(self):
@@ -199,20 +206,21 @@ class Trainer:
         progress = _progress_bar(cfg.total_steps, cfg.progress)
         interrupted = False
         start = window_start = time.perf_counter()
-        window_steps = 0
+        window_start_steps = self._window_steps
         try:
             while self.step_count < cfg.total_steps:
                 self.train_step()
-                window_steps += 1
                 if self.step_count % cfg.log_interval == 0 or self.step_count == cfg.total_steps:
                     now = time.perf_counter()
-                    self._log(writers, window_steps, now - window_start, progress)
-                    window_start, window_steps = now, 0
+                    timed = self._window_steps - window_start_steps  # steps since window_start
+                    self._log(writers, timed / max(now - window_start, 1e-9), progress)
+                    window_start, window_start_steps = now, 0
                 if self.evaluator is not None and (
                     self.step_count % cfg.eval_interval == 0 or self.step_count == cfg.total_steps
                 ):
                     self.evaluate(writers)
-                    window_start = time.perf_counter()  # evaluation time is not training time
+                    # evaluation time is not training time
+                    window_start, window_start_steps = time.perf_counter(), self._window_steps
                 elif progress is not None and self.step_count % 100 == 0:
                     progress.update(100)
         except KeyboardInterrupt:
@@ -308,8 +316,9 @@ class Trainer:
         curves show what a diverged learner does, and the summary says when it happened.
         """
         table = self.learner.q_table.table.detach()
-        # The sum of a run's table is finite iff every entry is (NaN and inf propagate; only
-        # entries near 1e34, themselves a divergence, could overflow it): one pass, no mask.
+        # The sum of a run's table is finite iff every entry is (NaN and inf propagate), unless
+        # it overflows: that needs entries of about 3e38 / table size (1e34 for the moving
+        # target's 8 robots), a divergence in any case. One pass, no mask.
         finite = table.flatten(start_dim=table.dim() - 3).sum(-1).isfinite()  # [R] or []
         for run, ok in enumerate(finite.reshape(-1).tolist()):
             if not ok and self.diverged_at[run] is None:
@@ -320,10 +329,10 @@ class Trainer:
                     stacklevel=2,
                 )
 
-    def _log(self, writers, window_steps: int, seconds: float, progress) -> None:
+    def _log(self, writers, steps_per_second: float, progress) -> None:
         self._check_finite()
-        windows = self.metrics.pop_window(window_steps)
-        steps_per_second = window_steps / max(seconds, 1e-9)
+        windows = self.metrics.pop_window(self._window_steps)
+        self._window_steps = 0
         step = self.step_count
         for window, history in zip(windows, self.histories, strict=True):
             window["steps_per_second"] = steps_per_second

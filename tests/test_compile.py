@@ -65,3 +65,14 @@ def _curves(history, leave_out):
         for k, values in history.items()
         if k not in leave_out
     }
+
+
+def test_many_compiled_trainers_in_one_process(monkeypatch):
+    """A sweep builds a Trainer per configuration; Dynamo's limit of 8 versions per code object
+    must not stop the ninth (traced with the eager backend here: the limit is Dynamo's)."""
+    compile_ = torch.compile
+    eager_backend = lambda fn, **kw: compile_(fn, backend="eager", **kw)  # noqa: E731
+    monkeypatch.setattr(torch, "compile", eager_backend)
+    for robots in range(1, 11):  # ten shapes, ten versions of joint_step
+        trainer = Trainer(config(f"robots={robots}", "num_envs=2", "compile=true"))
+        trainer.train_step()

@@ -315,3 +315,62 @@ def test_one_env_per_run_shortcut_gives_the_general_rule_exactly(beta):
     assert torch.equal(general, short)
     assert torch.equal(dq_a, dq_b) and torch.equal(share_a, share_b)
     assert counts.abs().sum() == 0 and sums.abs().sum() == 0  # scratch left zeroed
+
+
+@pytest.mark.parametrize(
+    "matrix",
+    [
+        uniform(4),
+        torch.eye(4),
+        self_weighted(4, 0.7),
+        torch.softmax(torch.randn(4, 4, generator=torch.Generator().manual_seed(0)), -1),
+    ],
+    ids=["uniform", "identity", "self", "dense"],
+)
+def test_mix_is_the_matrix_product(matrix):
+    """The O(n) path for a I + b 11^T (and the product for any other f) is sum_j f(i,j) x_j."""
+    corr = StaticCorrelation(matrix)
+    assert (corr.form is None) == (not _exchangeable(corr.matrix))
+    x = torch.randn(5, 4)
+    assert torch.allclose(corr.mix(x), x @ corr.matrix.T, atol=1e-6)
+
+
+def _exchangeable(matrix):
+    off = matrix[~torch.eye(4, dtype=torch.bool)]
+    return bool((matrix.diagonal() == matrix[0, 0]).all() and (off == off[0]).all())
+
+
+def test_a_loaded_matrix_gets_its_own_form():
+    corr = StaticCorrelation(uniform(3))
+    corr.load_state_dict(StaticCorrelation(torch.eye(3)).state_dict())
+    assert corr.form == (1.0, 0.0)
+    x = torch.randn(2, 3)
+    assert torch.equal(corr.mix(x), x)
+
+
+class _MatrixOnly(torch.nn.Module):
+    """A correlation that only returns its matrix (no ``mix``), as user code may write."""
+
+    def __init__(self, matrix):
+        super().__init__()
+        self.matrix = matrix
+
+    def forward(self, position=None):
+        return self.matrix
+
+
+@pytest.mark.parametrize("waiting", ["frozen", "excluded"])
+def test_a_correlation_without_mix_gives_the_same_targets(waiting):
+    matrix = self_weighted(3, 0.6)
+    g = torch.Generator().manual_seed(1)
+    args = (
+        torch.randn(6, 3, generator=g),  # q_taken
+        torch.randn(6, 3, 4, generator=g),  # next_q
+        torch.randn(6, 3, generator=g),  # reward
+        torch.rand(6, generator=g) < 0.3,  # terminated
+        torch.rand(6, 3, generator=g) < 0.4,  # waiting
+    )
+    fast = MultiQLoss(QTable(3, 5, 4), StaticCorrelation(matrix), gamma=0.9, waiting=waiting)
+    plain = MultiQLoss(QTable(3, 5, 4), _MatrixOnly(matrix), gamma=0.9, waiting=waiting)
+    (d_fast, u_fast), (d_plain, u_plain) = fast.td_error(*args), plain.td_error(*args)
+    assert torch.allclose(d_fast, d_plain, atol=1e-5) and torch.equal(u_fast, u_plain)

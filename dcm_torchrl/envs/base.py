@@ -375,5 +375,5 @@ class MultiRobotGridEnv(EnvBase):
         """Restores :meth:`get_env_state`'s output."""
         state = saved["state"]
         self._state = None if state is None else {k: v.to(self.device) for k, v in state.items()}
-        self._obs = None
+        self._obs = None if state is None else self._observe(self._state)
         self.rng.set_state(saved["rng"])

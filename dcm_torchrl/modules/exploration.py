@@ -169,7 +169,9 @@ class _ActionSelector(TensorDictModuleBase):
         self.device = torch.device(device)
         self.rng = CounterRNG(torch.zeros(0, dtype=torch.int64, device=self.device))
         self._value: float | None = None
-        self._value_t = torch.zeros((), device=self.device)
+        # float64, so that it rounds to a float32 q exactly as a Python float does, and to a
+        # float64 q not at all.
+        self._value_t = torch.zeros((), dtype=torch.float64, device=self.device)
 
     def _set_value(self, value: float) -> None:
         """Sets the exploration parameter (temperature, epsilon) on the host and the device.

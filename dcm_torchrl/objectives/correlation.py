@@ -84,6 +84,8 @@ class StaticCorrelation(nn.Module):
         super().__init__()
         self.register_buffer("matrix", check_row_stochastic(matrix.float()))
         self.form = exchangeable_form(self.matrix)  # (a, b) of a I + b 11^T, or None
+        # A loaded matrix may have another form than the one built here.
+        self.register_load_state_dict_post_hook(_refresh_form)
 
     @property
     def n_agents(self) -> int:
@@ -97,10 +99,26 @@ class StaticCorrelation(nn.Module):
         if self.form is None:
             return apply_matrix(self.matrix, x)
         a, b = self.form
-        out = x if a == 1.0 else a * x
-        if b == 0.0:  # identity: skip the sum, so that a diverged robot does not spread NaN
-            return out
-        return out + b * x.sum(-1, keepdim=True)  # [B, n]
+        if b == 0.0:  # identity: no sum, so that a diverged robot does not spread NaN
+            return x if a == 1.0 else a * x
+        mean_part = b * x.sum(-1, keepdim=True)  # [B, 1]
+        if a == 0.0:  # uniform
+            return mean_part.expand_as(x)
+        return a * x + mean_part  # [B, n]
+
+
+def _refresh_form(module: StaticCorrelation, incompatible_keys) -> None:
+    module.form = exchangeable_form(module.matrix)
+
+
+def mix(correlation: nn.Module, x: torch.Tensor, position: torch.Tensor | None) -> torch.Tensor:
+    """``sum_j f(i, j) x_j`` ``[B, n]`` for any correlation module.
+
+    Uses the module's own ``mix`` when it has one (the fast path), else the matrix it returns.
+    """
+    if hasattr(correlation, "mix"):
+        return correlation.mix(x, position)
+    return apply_matrix(correlation(position), x)
 
 
 def neighbors(position: torch.Tensor, radius: float) -> torch.Tensor:

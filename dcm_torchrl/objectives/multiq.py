@@ -32,6 +32,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
+from dcm_torchrl.objectives.correlation import mix
+
 WAITING_MODES = ("frozen", "excluded", "learn")
 
 
@@ -164,8 +166,9 @@ class MultiQLoss(MultiRobotTDLoss):
 
     Args:
         q_network: maps local states ``[*B, n]`` to action values ``[*B, n, A]``.
-        correlation: module returning ``f`` as ``[n, n]`` or ``[B, n, n]`` from positions
-            (see :mod:`dcm_torchrl.objectives.correlation`).
+        correlation: module returning ``f`` as ``[n, n]`` or ``[B, n, n]`` from positions;
+            a ``mix(x, position)`` method, if it has one, computes ``sum_j f(i, j) x_j``
+            without the matrix (see :mod:`dcm_torchrl.objectives.correlation`).
         gamma, waiting, waiting_reward: see :class:`MultiRobotTDLoss`.
 
     Examples:
@@ -194,15 +197,14 @@ class MultiQLoss(MultiRobotTDLoss):
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
         next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
-        mix = self.correlation.mix  # x -> sum_j f(i, j) x_j, [B, n]
+        f = self.correlation
         if self.waiting == "excluded":  # each row of f renormalised over the acting robots
             weight = acting.to(next_value.dtype)  # [B, n]
             tiny = torch.finfo(weight.dtype).tiny
-            mixed = mix(weight * next_value, next_position) / mix(weight, next_position).clamp_min(
-                tiny
-            )
+            mixed = mix(f, weight * next_value, next_position)
+            mixed = mixed / mix(f, weight, next_position).clamp_min(tiny)
         else:
-            mixed = mix(next_value, next_position)  # sum_j f(i,j) V_j, [B, n]
+            mixed = mix(f, next_value, next_position)  # sum_j f(i,j) V_j, [B, n]
         not_done = (~terminated).unsqueeze(-1).to(reward.dtype)  # [B, 1]
         target = reward + self.gamma * not_done * mixed  # y_i, [B, n]
         return target - q_taken, update

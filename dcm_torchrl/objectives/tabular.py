@@ -35,9 +35,14 @@ class TabularQUpdate:
             and owns ``q_network``, which must be a :class:`QTable`.
         alpha: learning rate in ``(0, 1]``.
         beta: learning rate for negative TD errors (hysteretic learning); ``None``: ``alpha``.
+        duplicates: whether several samples of one step can hit one entry (more than one
+            environment per run). False spares the table-sized scratch memory of the mean
+            rule; it is allocated on first need anyway.
     """
 
-    def __init__(self, loss_module, alpha: float, beta: float | None = None):
+    def __init__(
+        self, loss_module, alpha: float, beta: float | None = None, duplicates: bool = True
+    ):
         if not 0.0 < alpha <= 1.0:
             raise ValueError(f"alpha must be in (0, 1], got {alpha}")
         if beta is not None and not 0.0 < beta <= 1.0:
@@ -49,10 +54,18 @@ class TabularQUpdate:
         self.table = table
         self.alpha = float(alpha)
         self.beta = None if beta is None else float(beta)
-        size = table.table.numel()
-        # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts).
-        self._counts = torch.zeros(size, dtype=table.table.dtype, device=table.table.device)
-        self._sums = torch.zeros_like(self._counts) if beta is not None else self._counts[:0]
+        # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts),
+        # table-sized, so not allocated when no entry can repeat (one env per run).
+        self._counts = self._sums = None
+        if duplicates:
+            self._allocate_scratch()
+
+    def _allocate_scratch(self) -> None:
+        table = self.table.table
+        size = table.numel()
+        self._counts = torch.zeros(size, dtype=table.dtype, device=table.device)
+        sums_size = size if self.beta is not None else 0  # only hysteresis sums the errors
+        self._sums = torch.zeros(sums_size, dtype=table.dtype, device=table.device)
 
     def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Index of ``(run, robot, s, a)`` in the flattened table, ``[B, n]``."""
@@ -82,6 +95,8 @@ class TabularQUpdate:
         if t.observation.shape[0] == self.table.n_runs:  # one env per run: no entry repeats
             dq, share = _step_unique(flat_table, *samples, self.alpha, self.beta)
         else:
+            if self._counts is None:  # built with duplicates=False, yet given duplicates
+                self._allocate_scratch()
             # Eager calls the scatter directly; a compiled step calls it as an opaque custom
             # op, because inductor's scatter-add (a compare-and-swap loop per element on CPU)
             # is several times slower than ATen's index_add_, while all around it fuses well.
