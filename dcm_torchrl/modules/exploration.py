@@ -154,6 +154,8 @@ class _ActionSelector(TensorDictModuleBase):
 
     def __init__(
         self,
+        value: float,
+        schedule: Schedule | None = None,
         action_value_key=("agents", "action_value"),
         action_key=("agents", "action"),
         seed: int | None = None,
@@ -172,6 +174,8 @@ class _ActionSelector(TensorDictModuleBase):
         # float64, so that it rounds to a float32 q exactly as a Python float does, and to a
         # float64 q not at all.
         self._value_t = torch.zeros((), dtype=torch.float64, device=self.device)
+        self.schedule = schedule
+        self._set_value(value if schedule is None else schedule(0))
 
     def _set_value(self, value: float) -> None:
         """Sets the exploration parameter (temperature, epsilon) on the host and the device.
@@ -205,6 +209,8 @@ class _ActionSelector(TensorDictModuleBase):
 
     def set_step(self, step: int) -> None:
         """Moves the exploration parameter along its schedule (called once per training step)."""
+        if self.schedule is not None:
+            self._set_value(self.schedule(step))
 
     def select(self, q: torch.Tensor) -> torch.Tensor:
         """Actions ``[*B, n]`` for action values ``[*B, n, A]`` (greedy when evaluating)."""
@@ -224,28 +230,16 @@ class _ActionSelector(TensorDictModuleBase):
 class BoltzmannPolicy(_ActionSelector):
     """``p(a | s) = exp(Q(s,a)/T) / sum_b exp(Q(s,b)/T)`` (paper eq. 15, T = 1 there).
 
-    ``temperature`` is a plain attribute; with ``schedule`` (a :class:`Schedule` of
-    temperatures) :meth:`set_step` anneals it.
+    ``temperature`` reads and sets the exploration value; with ``schedule`` (a
+    :class:`Schedule` of temperatures) :meth:`set_step` anneals it.
     """
 
     def __init__(self, temperature: float = 1.0, schedule: Schedule | None = None, **kwargs):
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
-        super().__init__(**kwargs)
-        self.schedule = schedule
-        self.temperature = temperature if schedule is None else schedule(0)
+        super().__init__(temperature, schedule, **kwargs)
 
-    @property
-    def temperature(self) -> float:
-        return self._value
-
-    @temperature.setter
-    def temperature(self, value: float) -> None:
-        self._set_value(value)
-
-    def set_step(self, step: int) -> None:
-        if self.schedule is not None:
-            self.temperature = self.schedule(step)
+    temperature = property(lambda self: self._value, lambda self, v: self._set_value(v))
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         return self._draw(q, lambda rng: boltzmann_sample(q, self._value_t, rng))
@@ -257,21 +251,9 @@ class EpsilonGreedyPolicy(_ActionSelector):
     def __init__(self, epsilon: float = 0.1, schedule: Schedule | None = None, **kwargs):
         if not 0.0 <= epsilon <= 1.0:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
-        super().__init__(**kwargs)
-        self.schedule = schedule
-        self.epsilon = epsilon if schedule is None else schedule(0)
+        super().__init__(epsilon, schedule, **kwargs)
 
-    @property
-    def epsilon(self) -> float:
-        return self._value
-
-    @epsilon.setter
-    def epsilon(self, value: float) -> None:
-        self._set_value(value)
-
-    def set_step(self, step: int) -> None:
-        if self.schedule is not None:
-            self.epsilon = self.schedule(step)
+    epsilon = property(lambda self: self._value, lambda self, v: self._set_value(v))
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         return self._draw(q, lambda rng: epsilon_greedy_sample(q, self._value_t, rng))

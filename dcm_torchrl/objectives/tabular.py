@@ -123,19 +123,18 @@ def _scatter_mean(
     ``flat_table``: the flattened table (updated in place); ``counts``, ``sums``: zeroed
     scratch of the same size, left zeroed. ``index``, ``q_old``, ``delta``, ``weight`` ``[N]``:
     each sample's entry, its value before the step, TD error and 1 (0: the sample does not
-    update). Returns ``(dq, share)``
-    ``[N]``: the change of each sample's entry and ``weight / count(entry)``.
+    update). Returns ``(dq, share)`` ``[N]``: the change of each sample's entry and
+    ``weight / count(entry)``.
     """
     counts.index_add_(0, index, weight)
     share = weight / counts[index].clamp_min(1.0)  # 1/count(entry) per updated sample
     _clear(counts, index)
-    if beta is None:
-        rate = alpha
-    else:  # the sign of the entry's mean TD error picks its rate
+    mean_delta = None
+    if beta is not None:  # the sign of the entry's mean TD error picks its rate
         sums.index_add_(0, index, delta * share)
-        rate = torch.full_like(delta, alpha)  # [N], exact in the table's dtype
-        rate.masked_fill_(sums[index] < 0, beta)
+        mean_delta = sums[index]  # [N] the mean TD error of each sample's entry
         _clear(sums, index)
+    rate = _rate(mean_delta, delta, alpha, beta)
     flat_table.index_add_(0, index, rate * delta * share)
     # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
     # (1/count) counts every distinct entry once in the statistics.
@@ -157,10 +156,18 @@ def _step_unique(
     samples is the sample itself: no counting, no scratch memory, and a plain store instead of
     a scatter-add (which a compiled step fuses). Same numbers as the general rule.
     """
-    rate = alpha if beta is None else torch.full_like(delta, alpha).masked_fill_(delta < 0, beta)
+    rate = _rate(delta, delta, alpha, beta)  # an entry's mean TD error is its sample's
     new = q_old + rate * delta * weight  # [N]
     flat_table.index_put_((index,), new)
     return new - q_old, weight
+
+
+def _rate(mean_delta, delta: torch.Tensor, alpha: float, beta: float | None):
+    """The step size of each sample: ``alpha``, or ``beta`` where its entry's mean TD error is
+    negative (hysteresis); a ``[N]`` tensor in ``delta``'s dtype (exact for float64 tables)."""
+    if beta is None:
+        return alpha
+    return torch.full_like(delta, alpha).masked_fill_(mean_delta < 0, beta)
 
 
 def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:
