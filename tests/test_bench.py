@@ -210,3 +210,29 @@ def test_python_reference_rules_hold_on_a_random_run():
             values[r] += 1
         assert terminated == all(s == HOLD for s in next_obs)
     assert {-90.0, -1.0, 0.0, 179.0} <= values.keys()
+
+
+def test_compiled_level_is_timed_and_reported(tmp_path):
+    out = tmp_path / "bench"
+    cmd = [
+        sys.executable,
+        str(SCRIPT),
+        *("--envs", "moving_target", "--batch", "4", "--robots", "2"),
+        *("--repeats", "1", "--seconds", "0.01", "--compile", "--out", str(out)),
+    ]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
+    subprocess.run(cmd, cwd=tmp_path, env=env, check=True, timeout=400, capture_output=True)
+    data = json.loads((out / "bench.json").read_text())
+    compiled = [r for r in data["results"] if r["level"] == bench.COMPILED]
+    assert len(compiled) == 1 and compiled[0]["impl"] == "package"
+    assert compiled[0]["agent_steps_per_s"] > 0
+    ratio = [r for r in data["ratios"] if r["level"] == bench.COMPILED]
+    assert ratio and ratio[0]["vs_raw_torch"] > 0  # against the raw-torch train step
+    md = (out / "bench.md").read_text()
+    assert (
+        "`compiled`" in md
+        and "| B | n | raw train agent-steps/s | env | act | train | compiled |" in md
+    )
