@@ -1,9 +1,12 @@
-"""From an algorithm config to a learner: Q table, loss module, tabular update, policy.
+"""The algorithm registry: each algorithm's config, builder and linearisation, under its name.
 
 The algorithms differ only in the formula of their TD error (the loss module and its
-correlation matrix); the table, the batched update and action selection are shared. Registry:
-``ALGORITHMS[name](algo_config, env, seed) -> Learner``, where ``seed`` is one int, or one per
-independent run of ``env`` (``env.n_runs``; the learner then holds ``[R, n, S, A]`` tables).
+correlation matrix); the table, the batched update and action selection are shared.
+``ALGORITHMS[name]`` is an :class:`Algorithm`: its config dataclass (the Hydra schema
+``<name>_schema``), ``build(cfg, env, seed) -> Learner`` (``seed`` is one int, or one per
+independent run of ``env``, whose learner then holds ``[R, n, S, A]`` tables), and its
+:class:`Theory`, how the convergence analysis (:mod:`dcm_torchrl.analysis`, docs/theory.md)
+linearises it.
 
 ``reference`` is no learner but the env's hand-coded policy (the chaser of the moving target, the
 BFS policy of box pushing), expressed as a fixed Q table ``env.reference_values()``, so that it
@@ -12,7 +15,9 @@ runs through the same loop and logs the same curves.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -25,15 +30,17 @@ from dcm_torchrl.config import (
     VDNConfig,
 )
 from dcm_torchrl.envs import MultiRobotGridEnv
-from dcm_torchrl.envs.base import Transition
 from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy, QTable, Schedule
 from dcm_torchrl.objectives import (
-    MultiQLoss,
+    DCMLoss,
     MultiRobotTDLoss,
     TabularQUpdate,
     VDNLoss,
     make_correlation,
+    vdn_entry_rate,
 )
+from dcm_torchrl.objectives.correlation import identity, neighbors, self_weighted, uniform
+from dcm_torchrl.transition import Transition
 
 
 class NoUpdate:
@@ -52,14 +59,16 @@ class Learner:
     policy: BoltzmannPolicy | EpsilonGreedyPolicy
 
 
+# ---------------------------------------------------------------------------- builders
 def _seeds(seed: int | list[int]) -> list[int]:
     return [int(seed)] if isinstance(seed, int) else [int(s) for s in seed]
 
 
-def _table(env: MultiRobotGridEnv, init: float = 0.0) -> QTable:
+def _table(env: MultiRobotGridEnv, init: float = 0.0, dtype: torch.dtype | None = None) -> QTable:
     """One shared ``[n, S, A]`` table, or ``[R, n, S, A]`` for a multi-run env."""
     runs = env.n_runs if env.n_runs > 1 else None
-    return QTable(env.n_robots, env.n_states, env.n_actions, init=init, n_runs=runs).to(env.device)
+    table = QTable(env.n_robots, env.n_states, env.n_actions, init=init, n_runs=runs, dtype=dtype)
+    return table.to(env.device)
 
 
 def make_policy(
@@ -77,80 +86,197 @@ def make_policy(
 def _tabular_learner(
     cfg: TabularQConfig,
     env: MultiRobotGridEnv,
-    seed: int,
-    *,
-    loss_class=MultiQLoss,
-    loss_args=(),
+    seed,
+    loss_class: type[MultiRobotTDLoss],
+    *loss_args,
     alpha: float | None = None,
-    beta: float | None = None,
+    dtype: torch.dtype | None = None,
 ) -> Learner:
-    """The shared mechanism: a table, a TD formula (``loss_class``), the exact step, Boltzmann."""
-    q_table = _table(env, init=cfg.init_q)
+    """The shared mechanism: a table, a TD formula (``loss_class``), the exact step, a policy."""
+    q_table = _table(env, init=cfg.init_q, dtype=dtype)
     loss = loss_class(
-        q_table,
-        *loss_args,
-        gamma=cfg.gamma,
-        waiting=cfg.waiting,
-        waiting_reward=cfg.waiting_reward,
+        q_table, *loss_args, gamma=cfg.gamma, waiting=cfg.waiting, waiting_reward=cfg.waiting_reward
     )
-    return Learner(
-        q_table=q_table,
-        loss=loss,
-        update=TabularQUpdate(
-            loss,
-            alpha=cfg.alpha if alpha is None else alpha,
-            beta=beta,
-            duplicates=env.envs_per_run > 1,
-        ),
-        policy=make_policy(cfg, seed, env.device),
+    update = TabularQUpdate(
+        loss,
+        alpha=cfg.alpha if alpha is None else alpha,
+        beta=cfg.beta,
+        duplicates=env.envs_per_run > 1,
     )
+    return Learner(q_table, loss, update, make_policy(cfg, seed, env.device))
 
 
-def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
     f = make_correlation(
-        cfg.correlation, env.n_robots, self_weight=cfg.self_weight, radius=cfg.radius
+        cfg.correlation, env.n_robots, self_weight=cfg.self_weight, radius=cfg.radius, dtype=dtype
     )
-    return _tabular_learner(cfg, env, seed, loss_args=(f.to(env.device),), beta=cfg.beta)
+    return _tabular_learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype)
 
 
-def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
-    f = make_correlation("identity", env.n_robots)
-    return _tabular_learner(cfg, env, seed, loss_args=(f.to(env.device),))
+def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+    """Independent Q-learning is DCM with ``f = I`` (and hysteretic learners IQL with ``beta``)."""
+    f = make_correlation("identity", env.n_robots, dtype=dtype)
+    return _tabular_learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype)
 
 
-def build_hysteretic(cfg: HystereticConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
-    f = make_correlation("identity", env.n_robots)
-    return _tabular_learner(cfg, env, seed, loss_args=(f.to(env.device),), beta=cfg.beta)
+def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+    alpha = vdn_entry_rate(cfg.alpha, env.n_robots, cfg.step)
+    return _tabular_learner(cfg, env, seed, VDNLoss, alpha=alpha, dtype=dtype)
 
 
-def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
-    alpha = cfg.alpha / env.n_robots if cfg.step == "joint" else cfg.alpha
-    return _tabular_learner(cfg, env, seed, loss_class=VDNLoss, alpha=alpha)
-
-
-def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed: int) -> Learner:
+def reference_table(env: MultiRobotGridEnv) -> QTable:
+    """The env's hand-coded policy as fixed tables, each run with its own layout (built once)."""
     if not hasattr(env, "reference_values"):
         raise ValueError(f"algo=reference: {type(env).__name__} has no hand-coded reference policy")
-    env.reset()  # the reference may depend on the episode layout (the box's cell)
     q_table = _table(env)
     runs = q_table.run_tables()  # [R, n, S, A]
-    for r in range(env.n_runs):  # once, at build time: each run's own layout
+    for r in range(env.n_runs):  # off the hot path: each run's own layout
         runs.data[r].copy_(env.reference_values(run=r).expand_as(runs[r]))
+    return q_table
+
+
+def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+    env.reset()  # the reference may depend on the episode layout (the box's cell)
     # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
     policy = BoltzmannPolicy(1e-3, seeds=_seeds(seed), device=env.device)
-    return Learner(q_table=q_table, loss=None, update=NoUpdate(), policy=policy)
+    return Learner(q_table=reference_table(env), loss=None, update=NoUpdate(), policy=policy)
 
 
-ALGORITHMS = {
-    "dcm": build_dcm,
-    "iql": build_iql,
-    "hysteretic": build_hysteretic,
-    "vdn": build_vdn,
-    "reference": build_reference,
+# ---------------------------------------------------------------------------- linearisations
+# How the theory tool sees each update (docs/theory.md): once V = Q, one joint transition moves
+# the n taken entries by dQ = A Q + B R, one linear system per step size ("piece"): alpha, and
+# with hysteresis beta for negative TD errors. f is built in float64, the analysis's precision.
+F64 = torch.float64
+
+
+def _rate_pieces(cfg: TabularQConfig) -> list[tuple[str, str, float]]:
+    """``(piece, rate name, rate)``: one rate, or alpha for TD >= 0 and beta for TD < 0."""
+    if cfg.beta is None:
+        return [("", "alpha", cfg.alpha)]
+    return [("TD >= 0", "alpha", cfg.alpha), ("TD < 0", "beta", cfg.beta)]
+
+
+def _q_pieces(cfg: TabularQConfig, n: int, f: torch.Tensor, gamma: float) -> list:
+    from dcm_torchrl.analysis import update_matrix
+
+    return [(p, name, rate, update_matrix(f, rate, gamma)) for p, name, rate in _rate_pieces(cfg)]
+
+
+def _vdn_pieces(cfg: VDNConfig, n: int, f: None, gamma: float) -> list:
+    from dcm_torchrl.analysis import vdn_update
+
+    return [
+        (p, name, rate, vdn_update(n, rate, gamma, cfg.step)) for p, name, rate in _rate_pieces(cfg)
+    ]
+
+
+def _dcm_correlation(cfg: DCMConfig, n: int, position: torch.Tensor | None = None):
+    """``f [n, n]`` (``[S, n, n]`` for a dynamic ``f`` and positions ``[S, n, 2]``), float64."""
+    if cfg.correlation == "neighbors":
+        if position is None:
+            raise ValueError("correlation=neighbors is dynamic: pass the robots' positions [n, 2]")
+        return neighbors(torch.as_tensor(position), cfg.radius, dtype=F64)
+    static = {
+        "uniform": lambda: uniform(n, F64),
+        "identity": lambda: identity(n, F64),
+        "self": lambda: self_weighted(n, cfg.self_weight, F64),
+    }
+    return static[cfg.correlation]()
+
+
+def _beta_suffix(cfg: TabularQConfig) -> str:
+    return "" if cfg.beta is None else f"+beta={cfg.beta:g}"
+
+
+def _dcm_label(cfg: DCMConfig) -> str:
+    detail = {"self": f"self w={cfg.self_weight:g}", "neighbors": f"neighbors r={cfg.radius:g}"}
+    return f"dcm[{detail.get(cfg.correlation, cfg.correlation)}]{_beta_suffix(cfg)}"
+
+
+@dataclass(frozen=True)
+class Theory:
+    """How the convergence analysis linearises one algorithm.
+
+    Attributes:
+        pieces: ``(cfg, n, f, gamma) -> [(piece, rate name, rate, LinearUpdate)]``.
+        correlation: ``(cfg, n, position) -> f`` in float64, or None for an update without
+            one (VDN's team sum).
+        label: a short name for a config, e.g. ``dcm[uniform]``, ``vdn[per_robot]``.
+        custom_matrix: the analysis may replace ``f`` by a user's matrix (DCM).
+        dynamic: ``cfg -> bool``, whether ``f`` depends on the robots' positions.
+        team: only the team sum ``sum_i Q_i`` is learnt (VDN): the other ``n - 1`` directions
+            are marginal, so convergence is judged on the sum.
+    """
+
+    pieces: Callable[[Any, int, torch.Tensor | None, float], list]
+    correlation: Callable[..., torch.Tensor] | None
+    label: Callable[[Any], str]
+    custom_matrix: bool = False
+    dynamic: Callable[[Any], bool] = lambda cfg: False
+    team: bool = False
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """Everything the package knows about one algorithm."""
+
+    config: type
+    build: Callable[..., Learner]
+    theory: Theory | None  # None: no learning update to analyse
+
+
+def _independent(label: Callable[[Any], str]) -> Theory:
+    """IQL and hysteretic learners: ``f = I``, one piece per rate."""
+    return Theory(
+        pieces=_q_pieces, correlation=lambda cfg, n, position=None: identity(n, F64), label=label
+    )
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    "dcm": Algorithm(
+        DCMConfig,
+        build_dcm,
+        Theory(
+            pieces=_q_pieces,
+            correlation=_dcm_correlation,
+            label=_dcm_label,
+            custom_matrix=True,
+            dynamic=lambda cfg: cfg.correlation == "neighbors",
+        ),
+    ),
+    "iql": Algorithm(IQLConfig, build_iql, _independent(lambda cfg: f"iql{_beta_suffix(cfg)}")),
+    "hysteretic": Algorithm(
+        HystereticConfig, build_iql, _independent(lambda cfg: f"hysteretic[beta={cfg.beta:g}]")
+    ),
+    "vdn": Algorithm(
+        VDNConfig,
+        build_vdn,
+        Theory(
+            pieces=_vdn_pieces,
+            correlation=None,
+            label=lambda cfg: f"vdn[{cfg.step}]{_beta_suffix(cfg)}",
+            team=True,
+        ),
+    ),
+    "reference": Algorithm(ReferenceConfig, build_reference, None),
 }
 
+#: config name -> config dataclass, read off the registry.
+ALGO_CONFIGS: dict[str, type] = {name: a.config for name, a in ALGORITHMS.items()}
 
-def build_learner(cfg, env: MultiRobotGridEnv, seed: int | list[int]) -> Learner:
-    if cfg.name not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {cfg.name!r}; choose one of {sorted(ALGORITHMS)}")
-    return ALGORITHMS[cfg.name](cfg, env, seed)
+
+def algorithm(name: str) -> Algorithm:
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; choose one of {sorted(ALGORITHMS)}")
+    return ALGORITHMS[name]
+
+
+def build_learner(
+    cfg, env: MultiRobotGridEnv, seed: int | list[int], dtype: torch.dtype | None = None
+) -> Learner:
+    """The learner of an algorithm config on ``env``.
+
+    ``dtype`` is the tables' (default: torch's); the correlation matrix stays float32, as the
+    loss applies it to the table's dtype (the theory tool reads back the ``f`` actually used).
+    """
+    return algorithm(cfg.name).build(cfg, env, seed, dtype=dtype)

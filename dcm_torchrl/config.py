@@ -14,74 +14,27 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
-from dcm_torchrl.envs.box_pushing import DEFAULT_LAYOUT
-from dcm_torchrl.envs.layout import box_candidates, parse_layout
+from dcm_torchrl.checks import check as _check
+from dcm_torchrl.checks import check_choice as _check_choice
+from dcm_torchrl.envs import ENVS, BoxPushingConfig, MovingTargetConfig
+from dcm_torchrl.objectives.common import WAITING_MODES
 from dcm_torchrl.objectives.correlation import CORRELATIONS
-from dcm_torchrl.objectives.multiq import WAITING_MODES
+from dcm_torchrl.objectives.vdn import VDN_STEPS
 
-
-def _check(ok: bool, message: str) -> None:
-    if not ok:
-        raise ValueError(message)
-
-
-def _check_beta(beta) -> None:
-    _check(
-        beta is None or 0.0 < beta <= 1.0, f"algo.beta={beta} is not allowed; it must be in (0, 1]"
-    )
-
-
-def _check_choice(name: str, value: str, allowed) -> None:
-    _check(value in allowed, f"{name}={value!r} is not allowed; choose one of {sorted(allowed)}")
-
-
-# ---------------------------------------------------------------------------- environments
-@dataclass
-class MovingTargetConfig:
-    """Paper case study 2: catch a randomly moving target (see docs/environments.md)."""
-
-    name: str = "moving_target"
-    grid_size: int = 10  # side of the square grid
-    max_steps: int = 500  # truncate an episode after this many steps
-    observation: str = "relative"  # "relative": target offset (361 states); "absolute": both cells
-    step_reward: float = -1.0  # reward of an ordinary move
-    bump_reward: float = -90.0  # reward of a move off the grid (the robot stays)
-    grab_reward: float = 180.0  # bonus for grabbing the target
-    target_moves: bool = True  # False: the target never moves (a sanity-check variant)
-
-    def __post_init__(self):
-        _check(
-            self.grid_size >= 2, f"env.grid_size={self.grid_size} is not allowed; it must be >= 2"
-        )
-        _check(
-            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
-        )
-        _check_choice("env.observation", self.observation, ("relative", "absolute"))
-
-
-@dataclass
-class BoxPushingConfig:
-    """Paper case study 1: find a box, then push it to the exit together (see docs/environments.md)."""
-
-    name: str = "box_pushing"
-    layout: str = DEFAULT_LAYOUT  # ASCII map: '#' wall, 'S' start, 'E' exit, '.' free
-    max_steps: int = 500  # truncate an episode after this many steps
-    step_reward: float = -1.0  # ordinary move, and a successful push
-    bump_reward: float = -90.0  # search: a move into a wall or off the grid (the robot stays)
-    find_reward: float = 180.0  # search: entering the box's cell
-    disagree_reward: float = -90.0  # push: the robots chose different directions
-    blocked_reward: float = -90.0  # push: all agreed, but a wall or the edge blocks the box
-    exit_reward: float = 180.0  # push: the box reaches the exit (the task is finished)
-    redraw_box: bool = False  # True: a new box cell every episode (else one per run)
-
-    def __post_init__(self):
-        _check(
-            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
-        )
-        try:
-            box_candidates(parse_layout(self.layout))
-        except ValueError as err:
-            raise ValueError(f"env.layout is not a valid map: {err}") from None
+__all__ = [
+    "ENV_CONFIGS",
+    "AnalyzeConfig",
+    "BoxPushingConfig",
+    "DCMConfig",
+    "HystereticConfig",
+    "IQLConfig",
+    "MovingTargetConfig",
+    "ReferenceConfig",
+    "TabularQConfig",
+    "TrainConfig",
+    "VDNConfig",
+    "register_configs",
+]
 
 
 # ---------------------------------------------------------------------------- algorithms
@@ -101,6 +54,7 @@ class TabularQConfig:
     waiting: str = "frozen"  # how waiting robots take part: frozen | excluded | learn
     waiting_reward: float = -1.0  # a waiting robot's reward under waiting=learn
     init_q: float = 0.0  # initial value of every table entry
+    beta: float | None = None  # hysteresis: the rate of negative TD errors (None: alpha)
 
     def __post_init__(self):
         _check(
@@ -126,6 +80,10 @@ class TabularQConfig:
             f"algo.anneal_steps={self.anneal_steps} is not allowed; it must be >= 0",
         )
         _check_choice("algo.waiting", self.waiting, WAITING_MODES)
+        _check(
+            self.beta is None or 0.0 < self.beta <= 1.0,
+            f"algo.beta={self.beta} is not allowed; it must be in (0, 1]",
+        )
 
 
 @dataclass
@@ -136,11 +94,9 @@ class DCMConfig(TabularQConfig):
     correlation: str = "uniform"  # f: uniform (paper, 1/n) | identity | self | neighbors
     self_weight: float = 0.5  # own weight w for correlation=self
     radius: float = 2.0  # correlation=neighbors: average over robots within this distance
-    beta: float | None = None  # hysteresis: rate for negative TD errors (None: alpha)
 
     def __post_init__(self):
         super().__post_init__()
-        _check_beta(self.beta)
         _check(self.radius >= 0, f"algo.radius={self.radius} is not allowed; it must be >= 0")
         _check_choice("algo.correlation", self.correlation, CORRELATIONS)
         _check(
@@ -157,15 +113,22 @@ class IQLConfig(TabularQConfig):
 
 
 @dataclass
-class HystereticConfig(TabularQConfig):
-    """Hysteretic independent learners (Matignon et al. 2007): slow to unlearn after bad luck."""
+class HystereticConfig(IQLConfig):
+    """Hysteretic independent learners (Matignon et al. 2007): IQL with a smaller rate ``beta``
+    for negative TD errors, so that a robot is slow to unlearn after a teammate's bad luck.
+
+    It is IQL with ``beta`` set (the same builder); it keeps a name of its own because it is the
+    paper's reference [11] and comparisons list it apart.
+    """
 
     name: str = "hysteretic"
-    beta: float = 0.1  # rate for negative TD errors (alpha for positive ones)
+    beta: float | None = 0.1
 
     def __post_init__(self):
         super().__post_init__()
-        _check_beta(self.beta)
+        _check(
+            self.beta is not None, "algo=hysteretic needs algo.beta (without it, it is algo=iql)"
+        )
 
 
 @dataclass
@@ -179,7 +142,7 @@ class VDNConfig(TabularQConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        _check_choice("algo.step", self.step, ("joint", "per_robot"))
+        _check_choice("algo.step", self.step, VDN_STEPS)
 
 
 @dataclass
@@ -235,25 +198,43 @@ class TrainConfig:
             _check(value >= minimum, f"{key}={value} is not allowed; it must be >= {minimum}")
 
 
-#: Registries: config name -> schema.
-ENV_CONFIGS: dict[str, type] = {
-    "moving_target": MovingTargetConfig,
-    "box_pushing": BoxPushingConfig,
-}
-ALGO_CONFIGS: dict[str, type] = {
-    "dcm": DCMConfig,
-    "iql": IQLConfig,
-    "hysteretic": HystereticConfig,
-    "vdn": VDNConfig,
-    "reference": ReferenceConfig,
-}
+@dataclass
+class AnalyzeConfig:
+    """`python scripts/analyze.py robots=<n> algo=<algo> ...` (conf/analyze.yaml, docs/theory.md)."""
+
+    algo: Any = MISSING
+    robots: int = 8
+    samples: int = 1000  # random layouts for a dynamic correlation
+    grid_size: int = 10  # the layouts' grid side
+    seed: int = 0  # seeds the layouts and the random row-stochastic matrices
+    matrix: Any = None  # rows of a custom f (checked by analysis.linear.as_correlation)
+    sweep: bool = False  # every algorithm and correlation: the figures of docs/theory.md
+    empirical_steps: int = 500  # steps of the real update on a self-loop (0: skip the check)
+    out: str | None = None  # output directory
+
+    def __post_init__(self):
+        for key, low in (("robots", 1), ("samples", 1), ("grid_size", 1), ("empirical_steps", 0)):
+            value = getattr(self, key)
+            _check(value >= low, f"{key}={value} is not allowed; it must be >= {low}")
+
+
+#: Registry: env config name -> schema (each environment class names its own config).
+ENV_CONFIGS: dict[str, type] = {name: env.Config for name, env in ENVS.items()}
 
 
 def register_configs() -> None:
-    """Stores every schema in Hydra's ConfigStore (idempotent)."""
+    """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
+
+    The algorithm schemas come from the one algorithm registry,
+    :data:`dcm_torchrl.algorithms.ALGORITHMS` (imported here, not at the top: the registry
+    builds on these dataclasses).
+    """
+    from dcm_torchrl.algorithms import ALGORITHMS
+
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
+    cs.store(name="analyze_schema", node=AnalyzeConfig)
     for name, node in ENV_CONFIGS.items():
         cs.store(group="env", name=f"{name}_schema", node=node)
-    for name, node in ALGO_CONFIGS.items():
-        cs.store(group="algo", name=f"{name}_schema", node=node)
+    for name, algorithm in ALGORITHMS.items():
+        cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)

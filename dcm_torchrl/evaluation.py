@@ -63,8 +63,3 @@ class GreedyEvaluator:
             out["steps_to_finish"] = length_sum / successes if successes > 0 else float("nan")
             results.append(out)
         return results
-
-
-def table_lookup(values: torch.Tensor):
-    """A fixed ``[S, A]`` table (e.g. ``env.reference_values()``) as a ``q_values`` callable."""
-    return lambda observation: values[observation]  # [B, n, A]

@@ -36,6 +36,19 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], Any]) -> 
 
 
 def _umask() -> int:
+    """The process's umask, so that a file made by ``mkstemp`` (mode 0600) ends with the mode
+    ``open()`` would give it.
+
+    Linux reports it in ``/proc/self/status``. Elsewhere the only way to read it is to set it and
+    set it back; that is safe here because the two calls are adjacent and the package creates no
+    files from another thread in between.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
     mask = os.umask(0)
     os.umask(mask)
     return mask

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from dcm_torchrl.envs.base import Transition
+from dcm_torchrl.transition import Transition
 
 
 class TrainingMetrics:

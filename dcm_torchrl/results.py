@@ -14,7 +14,12 @@ from pathlib import Path
 
 import torch
 
-from dcm_torchrl.stats import bootstrap_mean_band, stratified_bootstrap_ci
+from dcm_torchrl.stats import (
+    FINAL_FRACTION,
+    bootstrap_mean_band,
+    final_value,
+    stratified_bootstrap_ci,
+)
 
 
 @dataclass
@@ -42,14 +47,8 @@ def find_summaries(paths) -> list[dict]:
     return found
 
 
-def final_value(curve: list[float], fraction: float) -> float:
-    """Mean of the last ``fraction`` of a learning curve (at least one point)."""
-    tail = curve[-max(1, round(len(curve) * fraction)) :]
-    return sum(tail) / len(tail)
-
-
 def group_runs(
-    summaries: list[dict], metric: str | None = None, final_fraction: float = 0.1
+    summaries: list[dict], metric: str | None = None, final_fraction: float = FINAL_FRACTION
 ) -> list[RunGroup]:
     groups: dict[tuple, RunGroup] = {}
     for s in summaries:

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import torch
 
+from dcm_torchrl.compiled import DeviceCounter
+
 MASK32 = 0xFFFFFFFF
 _GOLDEN = 0x9E3779B9  # 2**32 / phi, odd: spreads consecutive element indices
 _M1, _M2 = 0x7FEB352D, 0x846CA68B  # lowbias32 multipliers
@@ -82,52 +84,35 @@ class CounterRNG:
 
     def __init__(self, keys: torch.Tensor, counter: int = 0):
         self.keys = keys  # [K]
-        self.counter = int(counter)
+        # A device tensor with a host mirror, so that a compiled step advances it in its graph
+        # (see dcm_torchrl.compiled).
+        self.clock = DeviceCounter(counter, keys.device)
 
-    # The counter lives twice: as a 0-dim tensor on the keys' device (the truth, which a
-    # compiled step reads and advances inside its graph) and as a host int mirror, from which
-    # eager code mixes the salt on the host with no tensor op. A compiled step cannot touch
-    # the int (its value would be baked into the graph and every step would recompile), so it
-    # drops the mirror; the next eager read restores it with one transfer.
     @property
     def counter(self) -> int:
-        if self._host is None:
-            self._host = int(self._counter.item())
-        return self._host
+        return self.clock.host
 
     @counter.setter
     def counter(self, value: int) -> None:
-        self._host = int(value)
-        self._counter = torch.tensor(self._host, dtype=torch.int64, device=self.keys.device)
-
-    @classmethod
-    def from_seeds(cls, seeds: list[int], per_run: int, offset: int = 0, device="cpu"):
-        return cls(env_keys(seeds, per_run, offset, device))
+        self.clock.set(value)
 
     @property
     def device(self) -> torch.device:
         return self.keys.device
 
     def advance(self, steps: int = 1) -> None:
-        self._counter.add_(steps)
-        if torch.compiler.is_compiling():
-            self._host = None
-        elif self._host is not None:
-            self._host += steps
+        self.clock.advance(steps)
 
     def _base(self, stream: int, counter: int | None) -> torch.Tensor:
         """Per-key offset of (key, counter, stream), ``[K, 1]``.
 
-        Keys are already mixed and the salt is mixed on the host, so one xor suffices here;
-        the single mix per element in :meth:`bits` then decorrelates everything (halving the
-        integer ops per draw, which dominate the cost of a draw in eager mode).
+        Keys are already mixed and, in eager code, the salt is mixed on the host, so one xor
+        suffices here; the single mix per element in :meth:`bits` then decorrelates everything
+        (halving the integer ops per draw, which dominate the cost of a draw in eager mode).
         """
-        if counter is None and torch.compiler.is_compiling():
-            c = self._counter  # the same mix on a tensor, fused into the compiled step
-            salt = mix32(mix32(c & MASK32) + (c >> 32) + stream * _GOLDEN)
-        else:
-            c = self.counter if counter is None else int(counter)
-            salt = mix32_int(mix32_int(c & MASK32) + (c >> 32) + stream * _GOLDEN)
+        c = self.clock.value() if counter is None else int(counter)
+        mix = mix32 if isinstance(c, torch.Tensor) else mix32_int  # in a graph: the clock tensor
+        salt = mix(mix(c & MASK32) + (c >> 32) + stream * _GOLDEN)
         return (self.keys ^ salt).unsqueeze(-1)  # [K, 1]
 
     def bits(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:

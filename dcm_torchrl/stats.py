@@ -8,7 +8,27 @@ intervals from a *stratified* bootstrap: runs are resampled with replacement wit
 
 from __future__ import annotations
 
+import math
+
 import torch
+
+#: What "final" means for a learning curve everywhere (summaries, comparisons, the reproduction):
+#: the mean of its last 10 % of points.
+FINAL_FRACTION = 0.1
+
+
+def curve_tail(
+    curve: list[float], fraction: float = FINAL_FRACTION, minimum: int = 1
+) -> list[float]:
+    """The last ``floor(fraction * len(curve))`` points of a curve, at least ``minimum``."""
+    k = max(minimum, math.floor(len(curve) * fraction + 1e-9))  # 1e-9: 0.1 * 70 is 7.000...1
+    return list(curve[-k:]) if curve else []
+
+
+def final_value(curve: list[float], fraction: float = FINAL_FRACTION) -> float:
+    """Mean of the curve's tail (:func:`curve_tail`); NaN for an empty curve."""
+    tail = curve_tail(curve, fraction)
+    return sum(tail) / len(tail) if tail else float("nan")
 
 
 def trimmed_mean(x: torch.Tensor, proportion: float = 0.25) -> torch.Tensor:

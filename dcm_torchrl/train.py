@@ -8,11 +8,16 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from dcm_torchrl.compose import CONFIG_DIR  # the repository's conf/ (re-exported here)
 from dcm_torchrl.config import register_configs
 
-#: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+__all__ = ["CONFIG_DIR", "main", "run"]
 
+# A side effect at import, on purpose: @hydra.main composes the config before it calls `main`,
+# so the schemas (`defaults: [<name>_schema]` in conf/) must be in Hydra's ConfigStore before
+# then, and nothing of ours runs earlier. It is safe: storing the same nodes again only replaces
+# them (register_configs is idempotent), and it touches nothing but the ConfigStore. Scripts
+# that compose conf/ themselves (scripts/analyze.py) rely on this import registering them too.
 register_configs()
 
 

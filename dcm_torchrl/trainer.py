@@ -28,22 +28,27 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
-from dcm_torchrl.algorithms import build_learner
+from dcm_torchrl.algorithms import build_learner, reference_table
+from dcm_torchrl.compiled import compile_step
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
 from dcm_torchrl.evaluation import GreedyEvaluator
-from dcm_torchrl.io import save_torch, write_json, write_text
 from dcm_torchrl.logging import ScalarWriter
 from dcm_torchrl.metrics import TrainingMetrics
-from dcm_torchrl.modules import QTable
+from dcm_torchrl.rundir import (
+    aggregate_summary,
+    mean_std_by_key,
+    prepare_run_dir,
+    run_dirs,
+    run_summary,
+    write_config,
+    write_results,
+)
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
 POLICY_SEED_OFFSET = 1_000_003
 EVAL_SEED_OFFSET = 2_000_003
-#: Files a run writes; ``prepare_run_dir`` removes them before a run with ``exists=overwrite``.
-RUN_FILES = ("summary.json", "qtable.pt", "config.yaml")
 
 
 def resolve_device(name: str) -> torch.device:
@@ -53,35 +58,6 @@ def resolve_device(name: str) -> torch.device:
             f"device={name!r} is not available here (torch.cuda.is_available() is False); use device=cpu"
         )
     return device
-
-
-def prepare_run_dir(run_dir: Path, exists: str) -> None:
-    """Refuses (``exists=error``) or clears (``overwrite``) the artefacts of an earlier run."""
-    old = [run_dir / f for f in RUN_FILES if (run_dir / f).exists()]
-    old += sorted(run_dir.glob("events.out.tfevents.*"))
-    if not old:
-        return
-    if exists == "error":
-        raise FileExistsError(
-            f"run directory {run_dir} already holds a run ({old[0].name}); "
-            "pass exists=overwrite or choose another seed/config"
-        )
-    for f in old:
-        f.unlink()
-
-
-def run_dirs(run_dir: Path, cfg: TrainConfig) -> list[Path]:
-    """Where each run of ``cfg`` logs under ``log_runs=separate``.
-
-    In the standard layout (``run_dir`` ends in ``seed_<seed>``) the runs are its siblings
-    ``seed_<seed + r>``, exactly where a single run with that seed would go; otherwise they are
-    subdirectories ``run_dir/seed_<k>``. One run logs into ``run_dir`` itself.
-    """
-    if cfg.runs == 1:
-        return [run_dir]
-    if run_dir.name == f"seed_{cfg.seed}":
-        return [run_dir.parent / f"seed_{s}" for s in cfg.run_seeds]
-    return [run_dir / f"seed_{s}" for s in cfg.run_seeds]
 
 
 class Trainer:
@@ -134,12 +110,7 @@ class Trainer:
         self._window_steps = 0  # steps recorded in the metrics since the last window
         self.learner.policy.generator_for(self.env.num_envs)  # its keys, before any tracing
         if cfg.compile:
-            # Every Trainer shares the code of joint_step, and Dynamo allows a code object only
-            # 8 compiled versions; start this Trainer's count afresh (an older Trainer still in
-            # use then compiles its version again, once), so that a sweep of many compiled
-            # configurations in one process does not hit the limit.
-            torch._dynamo.reset_code(Trainer.joint_step.__code__)
-            self._joint_step = torch.compile(self.joint_step, fullgraph=True, dynamic=False)
+            self._joint_step = compile_step(self.joint_step, Trainer.joint_step)
 
     @property
     def history(self) -> dict[str, list[float]]:
@@ -200,8 +171,7 @@ class Trainer:
         writers = []
         for r, d in enumerate(dirs):
             prepare_run_dir(d, cfg.exists)
-            config = self._config_dict(r if separate else None)
-            write_text(d / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config)))
+            write_config(d, self._config_dict(r if separate else None))
             writers.append(ScalarWriter(d))
         progress = _progress_bar(cfg.total_steps, cfg.progress)
         interrupted = False
@@ -229,18 +199,17 @@ class Trainer:
             if progress is not None:
                 progress.close()
             wall = time.perf_counter() - start
+            per_run = [self._summary(wall, interrupted, variant, r) for r in range(self.n_runs)]
             if separate:
-                self.summaries = [
-                    self._summary(wall, interrupted, variant, r) for r in range(self.n_runs)
-                ]
+                self.summaries = per_run
             else:
-                self.summaries = [self._aggregate_summary(wall, interrupted, variant)]
+                config = self._config_dict()
+                self.summaries = [aggregate_summary(per_run, cfg.seed, self.run_seeds, config)]
             tables = self.learner.q_table.run_tables()  # [R, n, S, A]
             for r, d in enumerate(dirs):
                 writers[r].close()
                 table = tables[r] if separate else tables
-                save_torch(d / "qtable.pt", self._table_state(table))
-                write_json(d / "summary.json", self.summaries[r])
+                write_results(d, self._table_state(table), self.summaries[r])
         if interrupted:
             raise KeyboardInterrupt
         return self.summaries[0]
@@ -260,12 +229,8 @@ class Trainer:
         if self._reference_eval is None:
             env, R = self.env, self.n_runs
             out: list[dict[str, float]] = [{} for _ in range(R)]
-            if hasattr(env, "reference_values"):
-                reference = QTable(env.n_robots, env.n_states, env.n_actions, n_runs=R)
-                reference = reference.to(self.device)
-                for r in range(R):  # once per training, off the hot path
-                    reference.run_tables().data[r] = env.reference_values(run=r)
-                results = self.evaluator.evaluate(reference, self.cfg.eval_steps)
+            if hasattr(env, "reference_values"):  # once per training, off the hot path
+                results = self.evaluator.evaluate(reference_table(env), self.cfg.eval_steps)
                 out = [{f"reference_{k}": v for k, v in res.items()} for res in results]
             if hasattr(env, "shortest_steps"):
                 for r in range(R):
@@ -303,7 +268,7 @@ class Trainer:
                 writer.flush()
             return
         writer = writers[0]
-        for key, (mean, std) in _mean_std(windows).items():
+        for key, (mean, std) in mean_std_by_key(windows).items():
             if not math.isnan(mean):
                 writer.add_scalar(tag(key), mean, step)
                 writer.add_scalar(tag(f"{key}_std"), std, step)
@@ -361,82 +326,24 @@ class Trainer:
 
     def _summary(self, wall_time: float, interrupted: bool, variant: str, run: int = 0) -> dict:
         cfg = self.cfg
-        history, eval_history = self.histories[run], self.eval_histories[run]
-        success_key = f"{self.env.success_name}_per_1000_steps"
-        curve = history.get(success_key, [])
-        tail = curve[-max(1, len(curve) // 10) :]  # last 10 % of the windows
-        return {
-            "env": self.env_label,
-            "algo": cfg.algo.name,
-            "variant": variant,
-            "label": f"{cfg.algo.name}[{variant}]" if variant else cfg.algo.name,
-            "robots": cfg.robots,
-            "seed": self.run_seeds[run],
-            "num_envs": cfg.num_envs,
-            "runs_in_process": self.n_runs,
-            "steps": self.step_count,
-            "total_steps": cfg.total_steps,
-            "completed": self.step_count >= cfg.total_steps,
-            "interrupted": interrupted,
-            "diverged_at": self.diverged_at[run],
-            "wall_time_s": wall_time,
-            "success_metric": success_key,
-            "final": {
-                success_key: sum(tail) / len(tail) if tail else float("nan"),
-                **{f"eval/{k}": v[-1] for k, v in eval_history.items() if k != "step"},
-            },
-            "history": history,
-            "eval_history": eval_history,
-            "config": self._config_dict(run),
-        }
-
-    def _aggregate_summary(self, wall_time: float, interrupted: bool, variant: str) -> dict:
-        """One summary for all runs: curves are means over runs, ``<key>_std`` their spread."""
-        summary = self._summary(wall_time, interrupted, variant, 0)
-        summary["seed"] = self.cfg.seed
-        summary["run_seeds"] = self.run_seeds
-        summary["config"] = self._config_dict()
-
-        def combine(histories):
-            out = {"step": histories[0].get("step", [])}
-            # Keys logged at every window of every run (``episode_return`` is absent from a
-            # window in which no episode ended, so its points would not line up).
-            keys = [
-                k
-                for k in histories[0]
-                if k != "step" and all(len(h.get(k, ())) == len(out["step"]) for h in histories)
-            ]
-            for key in keys:
-                points = list(zip(*(h[key] for h in histories), strict=True))
-                stats = [_mean_std_values(p) for p in points]
-                out[key] = [m for m, _ in stats]
-                out[f"{key}_std"] = [s for _, s in stats]
-            return out
-
-        summary["history"] = combine(self.histories)
-        summary["eval_history"] = combine(self.eval_histories)
-        finals = [
-            self._summary(wall_time, interrupted, variant, r)["final"] for r in range(self.n_runs)
-        ]
-        shared = [k for k in finals[0] if all(k in f for f in finals)]
-        summary["final"] = {k: _mean_std_values([f[k] for f in finals])[0] for k in shared}
-        summary["final_per_run"] = finals
-        return summary
-
-
-def _mean_std_values(values) -> tuple[float, float]:
-    values = [v for v in values if not math.isnan(v)]
-    if not values:
-        return float("nan"), float("nan")
-    mean = sum(values) / len(values)
-    var = sum((v - mean) ** 2 for v in values) / max(len(values) - 1, 1)
-    return mean, math.sqrt(var)
-
-
-def _mean_std(windows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
-    """Mean and sample standard deviation over runs of every key the runs share."""
-    keys = [k for k in windows[0] if all(k in w for w in windows)]
-    return {k: _mean_std_values([w[k] for w in windows]) for k in keys}
+        return run_summary(
+            env_label=self.env_label,
+            algo=cfg.algo.name,
+            variant=variant,
+            robots=cfg.robots,
+            seed=self.run_seeds[run],
+            num_envs=cfg.num_envs,
+            runs_in_process=self.n_runs,
+            steps=self.step_count,
+            total_steps=cfg.total_steps,
+            interrupted=interrupted,
+            diverged_at=self.diverged_at[run],
+            wall_time_s=wall_time,
+            success_name=self.env.success_name,
+            history=self.histories[run],
+            eval_history=self.eval_histories[run],
+            config=self._config_dict(run),
+        )
 
 
 def _progress_bar(total: int, enabled: bool):

@@ -15,40 +15,15 @@ dynamic f) to ``out``; with ``sweep=true``: ``sweep.md``, ``sweep.json``, ``spec
 
 import re
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import hydra
-from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from dcm_torchrl import analysis
+from dcm_torchrl.analysis import plots
 from dcm_torchrl.io import write_json, write_text
-from dcm_torchrl.train import CONFIG_DIR  # also registers the algo schemas
-
-
-@dataclass
-class AnalyzeConfig:
-    """`python scripts/analyze.py robots=<n> algo=<algo> ...` (conf/analyze.yaml)."""
-
-    algo: Any = MISSING
-    robots: int = 8
-    samples: int = 1000
-    grid_size: int = 10
-    seed: int = 0
-    matrix: Any = None  # rows of a custom f (checked by analysis.as_correlation)
-    sweep: bool = False
-    empirical_steps: int = 500
-    out: str | None = None
-
-    def __post_init__(self):
-        for key, low in (("robots", 1), ("samples", 1), ("grid_size", 1), ("empirical_steps", 0)):
-            if getattr(self, key) < low:
-                raise ValueError(f"{key}={getattr(self, key)} is not allowed; it must be >= {low}")
-
-
-ConfigStore.instance().store(name="analyze_schema", node=AnalyzeConfig)
+from dcm_torchrl.train import CONFIG_DIR  # also registers the schemas (analyze_schema included)
 
 
 def _slug(text: str) -> str:
@@ -80,19 +55,19 @@ def run(cfg: DictConfig) -> Path:
         text = analysis.format_sweep(result)
         write_text(out / "sweep.md", text + "\n")
         write_json(out / "sweep.json", analysis.json_ready(result))
-        analysis.plot_sweep(result, out / "spectra.png")
-        analysis.plot_vdn_step(algo.alpha, algo.gamma, out / "vdn_step.png")
+        plots.plot_sweep(result, out / "spectra.png")
+        plots.plot_vdn_step(algo.alpha, algo.gamma, out / "vdn_step.png")
         dynamic = [report for report in result["reports"] if report["layouts"]]
-        analysis.plot_layouts(dynamic[0], out / "neighbors.png")
+        plots.plot_layouts(dynamic[0], out / "neighbors.png")
     else:
         report = analysis.analyze(algo, n, matrix=config.matrix, **options)
         out = Path(config.out or f"runs/analysis/robots_{n}/{_slug(report['algo'])}_{tag}")
         text = analysis.format_report(report)
         write_text(out / "report.md", text + "\n")
         write_json(out / "report.json", analysis.json_ready(report))
-        analysis.plot_report(report, out / "spectrum.png")
+        plots.plot_report(report, out / "spectrum.png")
         if report["layouts"]:
-            analysis.plot_layouts(report, out / "layouts.png")
+            plots.plot_layouts(report, out / "layouts.png")
     print(text)
     print(f"\nwrote {out}/")
     return out

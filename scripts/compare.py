@@ -17,6 +17,7 @@ from pathlib import Path
 
 from dcm_torchrl.io import write_json, write_text
 from dcm_torchrl.results import find_summaries, format_table, group_runs, plot_curves, table_rows
+from dcm_torchrl.stats import FINAL_FRACTION
 
 
 def main(argv=None) -> int:
@@ -28,7 +29,10 @@ def main(argv=None) -> int:
         "--metric", default=None, help="history key (default: each run's success metric)"
     )
     parser.add_argument(
-        "--final-fraction", type=float, default=0.1, help="tail of the curve averaged as 'final'"
+        "--final-fraction",
+        type=float,
+        default=FINAL_FRACTION,
+        help=f"tail of the curve averaged as 'final' (default {FINAL_FRACTION})",
     )
     parser.add_argument("--out", type=Path, default=None, help="output directory")
     parser.add_argument("--title", default="", help="plot title")

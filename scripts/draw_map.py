@@ -9,13 +9,9 @@ from __future__ import annotations
 
 import sys
 
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
-
-from dcm_torchrl.config import register_configs
+from dcm_torchrl.compose import compose_config
 from dcm_torchrl.envs import make_env
 from dcm_torchrl.render import save_frame
-from dcm_torchrl.train import CONFIG_DIR
 
 
 def main(argv: list[str]) -> int:
@@ -26,9 +22,7 @@ def main(argv: list[str]) -> int:
             out = arg.split("=", 1)[1]
         else:
             overrides.append(arg)
-    register_configs()
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        cfg = OmegaConf.to_object(compose("config", overrides=overrides))
+    cfg = compose_config(overrides).config
     env = make_env(cfg.env, n_robots=cfg.robots, num_envs=1, seed=cfg.seed)
     env.reset()
     title = f"{cfg.env.name}, seed {cfg.seed}"

@@ -1,11 +1,14 @@
 """Regenerate the paper's experiments with the package's own training code.
 
     python scripts/reproduce_paper.py                 # full run (under 30 min on 2 cores)
-    python scripts/reproduce_paper.py --quick         # a smoke test of every step (CI runs it)
+    python scripts/reproduce_paper.py --quick         # a smoke test of every step
+    python scripts/reproduce_paper.py --quick --steps 200   # shorter runs still (the tests)
     python scripts/reproduce_paper.py --seeds 5 algo.gamma=0.8   # overrides go to every run
 
 Writes ``docs/figures/reproduction/*.png`` and ``docs/reproduction.md`` (``--out`` to change),
-and keeps every run's directory (TensorBoard events, summary.json) under ``--runs``:
+and keeps every run's directory (TensorBoard events, summary.json) under ``--runs``
+(``<runs>/<quick|full>/<experiment>/<env>/robots_<n>/<algo>/<overrides>/seed_<k>``, the layout
+of ``python train.py`` below its ``runs/``):
 
 - Fig. 2 / Fig. 3: mean dQ of two robots in the box-searching and box-pushing phases,
   alpha = gamma = 0.9, Boltzmann T = 1 (``preset=paper``);
@@ -35,9 +38,11 @@ sys.path.insert(0, str(ROOT))
 
 from dcm_torchrl.io import atomic_write, write_text  # noqa: E402
 from dcm_torchrl.results import RunGroup, find_summaries, group_runs  # noqa: E402
-from dcm_torchrl.stats import bootstrap_mean_band  # noqa: E402
+from dcm_torchrl.stats import bootstrap_mean_band, curve_tail  # noqa: E402
 
 ALGOS = ("dcm", "iql", "vdn")
+#: The report's "final" level and its oscillation use the last 20 % of a curve.
+TAIL_FRACTION = 0.2
 
 
 @dataclass(frozen=True)
@@ -57,12 +62,15 @@ class Plan:
     jobs: list[Job] = field(default_factory=list)
 
 
-def make_plan(quick: bool, seeds: int | None, extra: list[str]) -> Plan:
-    """The experiments; ``quick`` shrinks every run so the whole pipeline runs in about a minute."""
+def make_plan(quick: bool, seeds: int | None, extra: list[str], steps: int | None = None) -> Plan:
+    """The experiments; ``quick`` shrinks every run so the whole pipeline runs in about a minute.
+
+    ``steps`` sets the length of every run (default: 30000; quick: 600).
+    """
     plan = Plan(
         seeds=seeds or (2 if quick else 3),
-        moving_steps=600 if quick else 30_000,
-        box_steps=600 if quick else 30_000,
+        moving_steps=steps or (600 if quick else 30_000),
+        box_steps=steps or (600 if quick else 30_000),
     )
     common = ["progress=false", "log_interval=100" if quick else "log_interval=1000"]
     for seed in range(plan.seeds):
@@ -111,29 +119,18 @@ def make_plan(quick: bool, seeds: int | None, extra: list[str]) -> Plan:
 
 
 def run_job(job: Job, runs_dir: str) -> str:
-    """Composes the config like ``train.py`` does and trains; returns the run directory."""
+    """Composes the config as ``python train.py <overrides>`` does and trains; returns the run
+    directory: train.py's own layout (below its ``runs/``) under ``<runs_dir>/<experiment>``."""
     import torch
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
 
-    from dcm_torchrl.config import register_configs
-    from dcm_torchrl.train import CONFIG_DIR
+    from dcm_torchrl.compose import compose_config
     from dcm_torchrl.trainer import Trainer
 
     torch.set_num_threads(1)  # processes run in parallel; one thread each is fastest here
-    register_configs()
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        config = OmegaConf.to_object(compose("config", overrides=list(job.overrides)))
-    env = next(o.split("=", 1)[1] for o in job.overrides if o.startswith("env="))
-    run_dir = (
-        Path(runs_dir)
-        / job.experiment
-        / env
-        / f"robots_{config.robots}"
-        / config.algo.name
-        / f"seed_{config.seed}"
-    )
-    Trainer(config).train(run_dir, env_label=env)
+    composed = compose_config(job.overrides)
+    run_dir = Path(runs_dir, job.experiment, *composed.run_dir.parts[1:])
+    # No variant: the figures group the runs of an experiment by plain algorithm name.
+    Trainer(composed.config).train(run_dir, env_label=composed.env_label)
     return str(run_dir)
 
 
@@ -185,7 +182,7 @@ def _plot_group(ax, g: RunGroup, label: str, reference_name: str) -> None:
 
 
 def _groups(runs_dir: Path, experiment: str, metric: str | None = None) -> dict[tuple, RunGroup]:
-    groups = group_runs(find_summaries([runs_dir / experiment]), metric, final_fraction=0.2)
+    groups = group_runs(find_summaries([runs_dir / experiment]), metric, TAIL_FRACTION)
     return {(g.env, g.robots, g.label): g for g in groups}
 
 
@@ -251,7 +248,9 @@ def figure_captures(runs_dir: Path, out: Path, robots) -> dict:
             half = next(
                 (s for s, v in zip(g.steps, mean.tolist(), strict=True) if v >= final / 2), None
             )
-            tail = mean[-max(2, len(mean) // 5) :]
+            tail = torch.tensor(
+                curve_tail(mean.tolist(), TAIL_FRACTION, minimum=2), dtype=mean.dtype
+            )
             facts[(n, label)] = {
                 "final": final,
                 "half_step": half,
@@ -370,6 +369,9 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--seeds", type=int, default=None, help="seeds per curve (default 3; quick: 2)"
     )
+    parser.add_argument(
+        "--steps", type=int, default=None, help="steps of every run (default 30000; quick: 600)"
+    )
     parser.add_argument("--jobs", type=int, default=2, help="training processes in parallel")
     parser.add_argument(
         "--runs", type=Path, default=ROOT / "runs" / "reproduction", help="run directories"
@@ -383,7 +385,7 @@ def main(argv=None) -> int:
     parser.add_argument("overrides", nargs="*", help="Hydra overrides applied to every run")
     args = parser.parse_args(argv)
 
-    plan = make_plan(args.quick, args.seeds, args.overrides)
+    plan = make_plan(args.quick, args.seeds, args.overrides, args.steps)
     runs_dir = args.runs / ("quick" if args.quick else "full")
     print(f"{len(plan.jobs)} runs, {args.jobs} at a time, into {runs_dir}", flush=True)
     start = time.perf_counter()
@@ -397,6 +399,7 @@ def main(argv=None) -> int:
     tasks = figure_tasks(runs_dir, figures)
     captures = figure_captures(runs_dir, figures, plan.robots)
     command = "python scripts/reproduce_paper.py" + (" --quick" if args.quick else "")
+    command += f" --steps {args.steps}" if args.steps else ""
     command += "".join(f" {o}" for o in args.overrides)
     minutes = (time.perf_counter() - start) / 60
     write_report(plan, dq, tasks, captures, args.out / "reproduction.md", figures, command, minutes)

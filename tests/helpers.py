@@ -2,9 +2,31 @@
 
 from __future__ import annotations
 
+import importlib
+import sys
+from pathlib import Path
+
 import torch
 
 from dcm_torchrl.envs import MovingTargetEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config(*overrides: str):
+    """The validated config of ``python train.py progress=false <overrides>``."""
+    from dcm_torchrl.compose import compose_config
+
+    return compose_config(["progress=false", *overrides]).config
+
+
+def load_script(name: str):
+    """Imports ``scripts/<name>.py`` as the module ``<name>`` (its ``main(argv)`` runs in this
+    process); importable by name, so that a spawned worker process can unpickle its functions."""
+    scripts = str(ROOT / "scripts")
+    if scripts not in sys.path:
+        sys.path.append(scripts)
+    return importlib.import_module(name)
 
 
 def place(env: MovingTargetEnv, position, target, waiting=None, step_count=None) -> None:
@@ -38,24 +60,14 @@ def actions(*a, num_envs: int = 1) -> torch.Tensor:
     return torch.tensor([list(a)] * num_envs, dtype=torch.int64)
 
 
-def multirun(sweep_dir, *overrides: str) -> None:
-    """Runs ``python train.py -m <overrides>`` for real (a subprocess) into ``sweep_dir``."""
-    import subprocess
-    import sys
-    from pathlib import Path
+def registered(group: str) -> list[str]:
+    """The names whose schema the package registers in ``group`` (``env``, ``algo``)."""
+    from hydra.core.config_store import ConfigStore
 
-    root = Path(__file__).resolve().parents[1]
-    subprocess.run(
-        [
-            sys.executable,
-            "train.py",
-            "-m",
-            *overrides,
-            "progress=false",
-            f"hydra.sweep.dir={sweep_dir}",
-        ],
-        cwd=root,
-        check=True,
-        timeout=600,
-        capture_output=True,
+    from dcm_torchrl.config import register_configs
+
+    register_configs()
+    suffix = "_schema.yaml"
+    return sorted(
+        n[: -len(suffix)] for n in ConfigStore.instance().list(group) if n.endswith(suffix)
     )

@@ -6,18 +6,16 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from helpers import load_script
 
 from dcm_torchrl import analysis as an
+from dcm_torchrl.compose import compose_config
 from dcm_torchrl.config import DCMConfig, HystereticConfig, IQLConfig, VDNConfig
-from dcm_torchrl.train import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parents[1]
 N_VALUES = (1, 2, 3, 8)
@@ -296,9 +294,10 @@ def test_analyze_reports_closed_form_bound_and_layouts():
         (lambda: an.as_correlation([[1.5, -0.5], [0.0, 1.0]]), "non-negative"),
         (lambda: an.as_correlation([[1.0], [0.5, 0.5]]), "not a square matrix"),
         (lambda: an.as_correlation(torch.eye(3), n=2), r"2 robots need an \[2, 2\] matrix"),
-        (lambda: an.update_matrix(torch.eye(2), 0.0, 0.9), "alpha=0.0 is not allowed"),
-        (lambda: an.update_matrix(torch.eye(2), 0.5, 1.0), "gamma=1.0 is not allowed"),
-        (lambda: an.vdn_update(2, 0.5, 0.9, "both"), "step='both' is not allowed"),
+        # the scalars the analysis linearises come from validated configs: the rule lives there
+        (lambda: an.analyze(DCMConfig(alpha=0.0), 2), "algo.alpha=0.0 is not allowed"),
+        (lambda: an.analyze(DCMConfig(gamma=1.0), 2), "algo.gamma=1.0 is not allowed"),
+        (lambda: an.analyze(VDNConfig(step="both"), 2), "algo.step='both' is not allowed"),
         (lambda: an.analyze(VDNConfig(), 2, matrix=[[1, 0], [0, 1]]), "only used by algo=dcm"),
     ],
 )
@@ -307,41 +306,48 @@ def test_bad_input_names_the_value(call, match):
         call()
 
 
+def test_importing_the_analysis_does_not_import_matplotlib(monkeypatch):
+    # matplotlib serves scripts/analyze.py's figures only: plots imports it when it draws. The
+    # package's modules are imported afresh with matplotlib blocked, then the originals restored.
+    import dcm_torchrl
+
+    importlib.import_module("dcm_torchrl.analysis.plots")  # so that its original comes back too
+    for name in [m for m in sys.modules if m.split(".")[:2] == ["dcm_torchrl", "analysis"]]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # importing it now raises ImportError
+    monkeypatch.setattr(dcm_torchrl, "analysis", an)
+    fresh = importlib.import_module("dcm_torchrl.analysis")
+    importlib.import_module("dcm_torchrl.analysis.plots")
+    assert fresh is not an and fresh.spectrum is not an.spectrum  # really imported again
+
+
 # ---------------------------------------------------------------------------- the script
 def _script():
-    spec = importlib.util.spec_from_file_location("analyze_script", ROOT / "scripts/analyze.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["analyze_script"] = module  # OmegaConf resolves the schema's annotations there
-    spec.loader.exec_module(module)
-    return module
+    return load_script("analyze")
 
 
 def _compose(*overrides):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return compose("analyze", overrides=list(overrides))
+    return compose_config(overrides, config_name="analyze", validate=False).cfg
 
 
-def test_script_runs_and_writes_its_files(tmp_path):
+def test_script_runs_and_writes_its_files(tmp_path, monkeypatch, capsys):
+    """``python scripts/analyze.py ...`` through its Hydra ``main``, in this process."""
+    from hydra.core.global_hydra import GlobalHydra
+
     out = tmp_path / "report"
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
-    }
-    cmd = [sys.executable, "scripts/analyze.py", "robots=3", "algo=dcm", "algo.alpha=0.9"]
-    done = subprocess.run(
-        [*cmd, "algo.gamma=0.9", "empirical_steps=100", f"out={out}"],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert done.returncode == 0, done.stderr
-    assert "| self-loop | - | -0.9 (x2), -0.09 |" in done.stdout
+    argv = ["analyze.py", "robots=3", "algo=dcm", "algo.alpha=0.9", "algo.gamma=0.9"]
+    monkeypatch.setattr(sys, "argv", [*argv, "empirical_steps=100", f"out={out}"])
+    try:
+        _script().main()
+    finally:
+        GlobalHydra.instance().clear()
+    printed = capsys.readouterr().out
+    assert "| self-loop | - | -0.9 (x2), -0.09 |" in printed
     report = json.loads((out / "report.json").read_text())
     assert report["robots"] == 3 and report["cases"][0]["radius"] == pytest.approx(0.91)
     assert (out / "spectrum.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "report.md").read_text().startswith("### dcm[uniform]")
+    assert (out / "report.md").read_text().strip() in printed
 
 
 def test_script_sweep_and_bad_matrix(tmp_path, capsys):

@@ -3,48 +3,49 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
-from helpers import multirun
+from helpers import load_script
 
-from dcm_torchrl.stats import iqm, stratified_bootstrap_ci, trimmed_mean
-
-ROOT = Path(__file__).resolve().parents[1]
+from dcm_torchrl.stats import final_value, iqm, stratified_bootstrap_ci, trimmed_mean
 
 
-def test_multirun_then_compare(tmp_path):
+def test_multirun_then_compare(tmp_path, train_py, capsys):
     sweep = tmp_path / "sweep"
-    multirun(
-        sweep,
+    train_py(
+        "-m",
         "algo=dcm,iql",
         "robots=1,2",
         "seed=0,1",
-        "num_envs=4",
-        "total_steps=200",
+        "num_envs=2",
+        "total_steps=100",
         "log_interval=50",
+        "eval_interval=0",
+        "progress=false",
         "hydra/launcher=joblib",
         "hydra.launcher.n_jobs=2",
+        f"hydra.sweep.dir={sweep}",
     )
     summaries = sorted(sweep.rglob("summary.json"))
     assert len(summaries) == 8
     assert (
-        sweep / "moving_target/robots_2/iql/num_envs=4,total_steps=200/seed_1/summary.json"
+        sweep / "moving_target/robots_2/iql/num_envs=2,total_steps=100/seed_1/summary.json"
     ).exists()
-    out = subprocess.run(
-        [sys.executable, "scripts/compare.py", str(sweep), "--out", str(tmp_path / "cmp")],
-        cwd=ROOT,
-        check=True,
-        timeout=300,
-        capture_output=True,
-        text=True,
-    )
-    assert "| moving_target | 2 | iql[num_envs=4,total_steps=200] | 2 |" in out.stdout
+    capsys.readouterr()
+    assert load_script("compare").main([str(sweep), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    assert "| moving_target | 2 | iql[num_envs=2,total_steps=100] | 2 |" in out
     rows = json.loads((tmp_path / "cmp" / "table.json").read_text())
     assert len(rows) == 4 and all(r["seeds"] == 2 for r in rows)
+    # Each row's mean is the mean over its seeds of each run's final value.
+    for row in rows:
+        finals = [
+            final_value(s["history"][s["success_metric"]])
+            for s in map(json.loads, (p.read_text() for p in summaries))
+            if (s["robots"], s["label"]) == (row["robots"], row["label"])
+        ]
+        assert len(finals) == 2 and row["mean"] == pytest.approx(sum(finals) / 2)
     png = (tmp_path / "cmp" / "curves.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 

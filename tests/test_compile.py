@@ -2,8 +2,9 @@
 
 The eager step is the reference. Each case compiles once (tens of seconds on a small CPU), so
 there are two: the shared learner with duplicate entries (the custom scatter op) on the moving
-target, and one environment per run (the in-graph store) on box pushing with an annealed
-epsilon, which also checks that a changing exploration value does not recompile.
+target, and independent runs of one environment each (run offsets, the in-graph store) on box
+pushing with an annealed epsilon, which also checks that a changing exploration value does not
+recompile.
 """
 
 from __future__ import annotations
@@ -11,22 +12,17 @@ from __future__ import annotations
 import pytest
 import torch
 import torch._dynamo
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from helpers import config
 
-from dcm_torchrl.train import CONFIG_DIR
 from dcm_torchrl.trainer import Trainer
-
-
-def config(*overrides):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return OmegaConf.to_object(compose("config", overrides=["progress=false", *overrides]))
 
 
 @pytest.mark.parametrize(
     "overrides",
     [
-        ["env=moving_target", "robots=3", "num_envs=8", "runs=2", "algo=dcm"],
+        # bench.py --compile's configuration (tests/test_bench.py), so that inductor's graph
+        # cache compiles it once for both
+        ["env=moving_target", "robots=2", "num_envs=4", "algo=dcm"],
         [
             "env=box_pushing",
             "robots=2",
@@ -68,11 +64,13 @@ def _curves(history, leave_out):
 
 
 def test_many_compiled_trainers_in_one_process(monkeypatch):
-    """A sweep builds a Trainer per configuration; Dynamo's limit of 8 versions per code object
-    must not stop the ninth (traced with the eager backend here: the limit is Dynamo's)."""
+    """A sweep builds a Trainer per configuration; Dynamo's limit of compiled versions per code
+    object (8, lowered to 2 here so that three Trainers cross it) must not stop the next one
+    (traced with the eager backend here: the limit is Dynamo's)."""
     compile_ = torch.compile
     eager_backend = lambda fn, **kw: compile_(fn, backend="eager", **kw)  # noqa: E731
     monkeypatch.setattr(torch, "compile", eager_backend)
-    for robots in range(1, 11):  # ten shapes, ten versions of joint_step
+    monkeypatch.setattr(torch._dynamo.config, "recompile_limit", 2)
+    for robots in range(1, 4):  # three shapes, three versions of joint_step
         trainer = Trainer(config(f"robots={robots}", "num_envs=2", "compile=true"))
         trainer.train_step()

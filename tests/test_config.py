@@ -2,20 +2,26 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import pytest
-from hydra import compose, initialize_config_dir
+from helpers import load_script, registered
+from hydra.core.config_store import ConfigStore
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigKeyError, ValidationError
 
-from dcm_torchrl.config import ALGO_CONFIGS, ENV_CONFIGS, DCMConfig, TrainConfig
-from dcm_torchrl.train import CONFIG_DIR
+from dcm_torchrl.compose import CONFIG_DIR, compose_config
+from dcm_torchrl.config import DCMConfig, TrainConfig
+
+CONF = Path(CONFIG_DIR)
+ENVS = sorted(p.stem for p in (CONF / "env").glob("*.yaml"))
+ALGOS = sorted(p.stem for p in (CONF / "algo").glob("*.yaml"))
 
 
 def load(*overrides):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        cfg = compose("config", overrides=list(overrides))
-    return OmegaConf.to_object(cfg)
+    return compose_config(overrides).config
 
 
 def test_defaults_compose():
@@ -26,11 +32,102 @@ def test_defaults_compose():
     assert cfg.algo.alpha == 0.9 and cfg.algo.gamma == 0.9 and cfg.algo.temperature == 1.0
 
 
-@pytest.mark.parametrize("env", sorted(ENV_CONFIGS))
-@pytest.mark.parametrize("algo", sorted(ALGO_CONFIGS))
-def test_every_registered_config_composes(env, algo):
-    cfg = load(f"env={env}", f"algo={algo}", "robots=3")
-    assert cfg.env.name == env and cfg.algo.name == algo and cfg.robots == 3
+def test_every_registered_schema_has_a_config_file():
+    assert ENVS and ALGOS
+    assert set(registered("env")) <= set(ENVS) and set(registered("algo")) == set(ALGOS)
+
+
+def _group_file(group: str, name: str) -> tuple[str, list]:
+    """The schema that ``conf/<group>/<name>.yaml`` starts from, and its YAML layers (the files
+    it extends first; ``defaults`` lists a schema, a parent file of the group, ``_self_``)."""
+    node = OmegaConf.load(CONF / group / f"{name}.yaml")
+    schema, layers = None, []
+    for entry in node.pop("defaults"):
+        if entry == "_self_":
+            layers.append(node)
+        elif entry.endswith("_schema"):
+            schema = entry
+        else:
+            schema, parent = _group_file(group, entry)
+            layers += parent
+    return schema, layers
+
+
+def _expected(env: str, algo: str, *overrides: str) -> TrainConfig:
+    """The documented layering of conf/config.yaml, merged by hand: the schemas, the root file,
+    env and algo files, ``env_defaults/<env>``, ``preset/<env>_<algo>``, then the command line."""
+    cs = ConfigStore.instance()
+    root = OmegaConf.load(CONF / "config.yaml")
+    del root["defaults"], root["hydra"]
+    groups = {}
+    for group, name in (("env", env), ("algo", algo)):
+        schema, layers = _group_file(group, name)
+        groups[group] = OmegaConf.merge(cs.load(f"{group}/{schema}.yaml").node, *layers)
+    optional = [CONF / "env_defaults" / f"{env}.yaml", CONF / "preset" / f"{env}_{algo}.yaml"]
+    merged = OmegaConf.merge(
+        cs.load("train_schema.yaml").node,
+        root,
+        groups,
+        *[OmegaConf.load(p) for p in optional if p.exists()],
+        OmegaConf.from_dotlist(list(overrides)),
+    )
+    return OmegaConf.to_object(merged)
+
+
+@pytest.mark.parametrize("env", ENVS)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_config_composes_to_its_files(env, algo):
+    composed = compose_config([f"env={env}", f"algo={algo}", "robots=3"])
+    cfg = composed.config
+    assert cfg == _expected(env, algo, "robots=3")
+    assert cfg.algo.name == algo and cfg.robots == 3 and composed.env_label == env
+    assert cfg.env.name in registered("env") and cfg.algo.name in registered("algo")
+
+
+def test_overrides_win_and_set_the_variant():
+    composed = compose_config(
+        ["env=box_pushing", "algo=iql", "robots=3", "seed=4", "algo.alpha=0.3", "num_envs=5"]
+    )
+    cfg = composed.config
+    assert cfg == _expected(
+        "box_pushing", "iql", "robots=3", "seed=4", "algo.alpha=0.3", "num_envs=5"
+    )
+    assert (cfg.algo.alpha, cfg.robots, cfg.seed, cfg.num_envs) == (0.3, 3, 4, 5)
+    assert cfg.algo.epsilon_final == 0.05  # the rest of the preset still applies
+    # env, algo, robots and seed have directories of their own; the others name the variant.
+    assert composed.variant == "algo.alpha=0.3,num_envs=5"
+    assert composed.run_dir == Path(
+        "runs/box_pushing/robots_3/iql/algo.alpha=0.3,num_envs=5/seed_4"
+    )
+    assert compose_config(["hydra.run.dir=elsewhere/run"]).run_dir == Path("elsewhere/run")
+    # validate=False: the DictConfig as @hydra.main passes it, no dataclasses, no checks.
+    raw = compose_config(["algo.alpha=2"], validate=False)
+    assert raw.config is None and raw.cfg.algo.alpha == 2 and "hydra" not in raw.cfg
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["robots=1", "num_envs=2", "total_steps=20", "log_interval=10", "eval_interval=0", "seed=3"],
+        ["env=box_pushing_rooms", "algo=vdn", "algo.step=per_robot", "total_steps=20",
+         "log_interval=10", "eval_interval=0", "algo.waiting=learn", "num_envs=1"],
+    ],
+)  # fmt: skip
+def test_compose_config_knows_where_train_py_writes(tmp_path, train_py, overrides):
+    composed = compose_config([*overrides, "progress=false"])
+    train_py(*overrides, "progress=false", cwd=tmp_path)
+    (summary_file,) = tmp_path.rglob("summary.json")
+    assert summary_file == tmp_path / composed.run_dir / "summary.json"
+    summary = json.loads(summary_file.read_text())
+    assert summary["variant"] == composed.variant and summary["env"] == composed.env_label
+    assert summary["config"] == OmegaConf.to_container(composed.cfg)
+
+
+def test_draw_map_script(tmp_path, capsys):
+    out = tmp_path / "map.png"
+    assert load_script("draw_map").main(["env=box_pushing_rooms", "seed=2", f"out={out}"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert str(out) in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
@@ -122,7 +219,8 @@ def test_box_pushing_comes_with_its_tuned_preset_and_the_paper_preset_restores_t
         0,
     )
     iql = load("env=box_pushing", "algo=iql")
-    assert iql.algo.alpha == 0.1 and not hasattr(iql.algo, "beta")
+    # The DCM preset's beta does not reach IQL (no field, or none set: no hysteresis).
+    assert iql.algo.alpha == 0.1 and getattr(iql.algo, "beta", None) is None
     # The command line still wins over a preset.
     assert load("env=box_pushing", "algo.alpha=0.3", "robots=3").algo.alpha == 0.3
     # The moving target keeps the paper's settings.

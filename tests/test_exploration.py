@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -64,8 +65,6 @@ def test_schedules():
     geo = Schedule(100.0, 1.0, steps=10, kind="geometric")
     assert geo(0) == 100.0 and abs(geo(5) - 10.0) < 1e-9 and abs(geo(10) - 1.0) < 1e-9
     assert Schedule(0.3)(10**6) == 0.3 and Schedule(0.3, 0.1, steps=0)(5) == 0.3
-    import pytest
-
     with pytest.raises(ValueError, match="positive"):
         Schedule(0.0, 1.0, steps=10, kind="geometric")
 
@@ -82,10 +81,45 @@ def test_policies_follow_their_schedule():
     assert e.epsilon == 0.5
 
 
-def test_greedy_random_ties_is_uniform_over_maxima():
+@pytest.mark.parametrize("kind", ["generator", "counter_rng"])
+def test_greedy_random_ties_is_uniform_over_exactly_the_maxima(kind):
+    """Ties go to each maximum equally often, never to a non-maximum however close, and a
+    unique maximum is always chosen; with a torch.Generator and with the counter-based RNG."""
     from dcm_torchrl.modules import greedy_random_ties
+    from dcm_torchrl.rng import CounterRNG, env_keys
 
-    q = torch.tensor([1.0, 3.0, 3.0, 0.0]).expand(40_000, 4)
-    a = greedy_random_ties(q, torch.Generator().manual_seed(0))
-    counts = torch.bincount(a, minlength=4)
-    assert counts[0] == 0 and counts[3] == 0 and abs(counts[1] / 40_000 - 0.5) < 0.02
+    patterns = torch.tensor(
+        [
+            [1.0, 3.0, 3.0, 0.0],  # two adjacent maxima
+            [3.0, 1.0, 3.0, 3.0],  # three, apart
+            [0.0, 0.0, 0.0, 0.0],  # all tied: a zero-initialised table
+            [-90.0, 180.0, 180.0 - 2**-16, 180.0],  # float32's next value below is no tie
+            [-5.0, 0.0, -5.0, -1e-6],  # a unique maximum, the others close below
+            [0.0, 0.0, 0.0, 5.0],  # a unique maximum last (the end of the cumsum)
+            [5.0, 4.0, 4.0, 4.0],  # a unique maximum first
+        ]
+    )
+    draws = 20_000
+    q = patterns.expand(draws, *patterns.shape)  # [draws, patterns, A]
+    if kind == "generator":
+        rng = torch.Generator().manual_seed(0)
+    else:
+        rng = CounterRNG(env_keys([0], per_run=draws))
+    a = greedy_random_ties(q, rng)
+    assert a.shape == (draws, len(patterns))
+    for row, actions in zip(patterns, a.T, strict=True):
+        counts = torch.bincount(actions, minlength=4)
+        maxima = row == row.max()
+        assert counts[~maxima].sum() == 0, (row, counts)  # never a non-maximum
+        k = int(maxima.sum())
+        expected = draws / k
+        observed = counts[maxima].double()
+        assert ((observed / draws - 1 / k).abs() < 0.015).all(), (row, counts)
+        chi2 = ((observed - expected) ** 2 / expected).sum()
+        assert chi2 < 22, (row, counts)  # k - 1 <= 3 degrees of freedom: p < 1e-4 beyond
+    # Two robots facing the same tie break it independently: each pair of maxima equally often.
+    twins = torch.tensor([[1.0, 3.0, 3.0, 0.0]] * 2).expand(draws, 2, 4)
+    pair = greedy_random_ties(twins, rng)
+    joint = torch.bincount(pair[:, 0] * 4 + pair[:, 1], minlength=16).view(4, 4)
+    assert joint.sum() == joint[1:3, 1:3].sum() == draws
+    assert ((joint[1:3, 1:3] / draws - 0.25).abs() < 0.015).all(), joint

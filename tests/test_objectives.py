@@ -4,26 +4,34 @@ from __future__ import annotations
 
 import pytest
 import torch
-from tensordict import TensorDict
 
-from dcm_torchrl.envs import Transition
 from dcm_torchrl.modules import QTable
 from dcm_torchrl.objectives import (
+    DCMLoss,
     MultiQLoss,
     StaticCorrelation,
     TabularQUpdate,
     VDNLoss,
     make_correlation,
+    mix,
 )
-from dcm_torchrl.objectives.correlation import check_row_stochastic, self_weighted, uniform
+from dcm_torchrl.objectives.correlation import (
+    apply_matrix,
+    check_row_stochastic,
+    exchangeable_mix,
+    self_weighted,
+    uniform,
+)
+from dcm_torchrl.transition import Transition
 
 
-def make(q_values, gamma, alpha, correlation="uniform", **loss_kwargs):
+def make(q_values, gamma, alpha, correlation="uniform", self_weight=0.5, **loss_kwargs):
     q_values = torch.tensor(q_values, dtype=torch.float32)  # [n, S, A]
     n, S, A = q_values.shape
     table = QTable(n, S, A)
     table.table.data.copy_(q_values)
-    loss = MultiQLoss(table, make_correlation(correlation, n), gamma=gamma, **loss_kwargs)
+    f = make_correlation(correlation, n, self_weight=self_weight)
+    loss = DCMLoss(table, f, gamma=gamma, **loss_kwargs)
     return table, loss, TabularQUpdate(loss, alpha=alpha)
 
 
@@ -154,77 +162,31 @@ def test_iql_ignores_the_other_robots_values():
     assert table.table[:, 0, 0].tolist() == [0.5, 50.0]
 
 
-def test_iql_and_dcm_coincide_for_one_robot():
-    gen = torch.Generator().manual_seed(3)
-    tables = []
-    for corr in ("uniform", "identity"):
-        table, _, update = make(
-            torch.zeros(1, 5, 2).tolist(), gamma=0.9, alpha=0.9, correlation=corr
-        )
-        g = torch.Generator().manual_seed(3)
-        for _ in range(50):
-            s, s2 = torch.randint(0, 5, (2, 4, 1), generator=g)
-            a = torch.randint(0, 2, (4, 1), generator=g)
-            r = torch.randn(4, 1, generator=g)
-            update.step(transition(s.tolist(), a.tolist(), r.tolist(), s2.tolist()))
-        tables.append(table.table.data)
-    del gen
-    assert torch.equal(tables[0], tables[1])
-
-
-def test_loss_module_forward_and_gradient_step_agree_with_tabular_step():
-    q = [[[1.0, 2.0], [3.0, 0.0], [0.0, 0.0]], [[0.0, 4.0], [5.0, 1.0], [0.0, 0.0]]]
-    table, loss, update = make(q, gamma=0.9, alpha=0.5)
-    td = TensorDict(
-        {
-            ("agents", "observation"): torch.tensor([[0, 1]]),
-            ("agents", "action"): torch.tensor([[1, 0]]),
-            ("agents", "waiting"): torch.zeros(1, 2, dtype=torch.bool),
-            ("next", "agents", "observation"): torch.tensor([[1, 0]]),
-            ("next", "agents", "reward"): torch.tensor([[[-1.0], [2.0]]]),
-            ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
-        },
-        batch_size=[1],
+@pytest.mark.parametrize("correlation", ["uniform", "identity", "self"])
+def test_three_robots_match_a_plain_python_loop_over_a_random_trajectory(correlation):
+    """Eq. 2 written out robot by robot, f entry by entry, against the batched step (n = 3)."""
+    n, S, A, alpha, gamma = 3, 4, 3, 0.4, 0.8
+    f = make_correlation(correlation, n, self_weight=0.6)().tolist()  # [n][n]
+    table, _, update = make(
+        torch.zeros(n, S, A).tolist(), gamma, alpha, correlation, self_weight=0.6
     )
-    out = loss(td)
-    # delta = (0.15, 0.15): loss = 0.5 * mean(delta^2)
-    assert out["td_error"].tolist()[0] == pytest.approx([0.15, 0.15], abs=1e-5)
-    assert out["loss_value"].item() == pytest.approx(0.5 * 0.15**2, rel=1e-4)
-    out["loss_value"].backward()
-    # d loss / dQ = -delta / (number of updated samples): SGD with lr = alpha * 2 is the tabular step
-    with torch.no_grad():
-        table.table -= 0.5 * 2 * table.table.grad
-    expected = torch.tensor(q)
-    expected[0, 0, 1], expected[1, 1, 0] = 2.075, 5.075
-    assert torch.allclose(table.table.data, expected)
-    del update
+    reference = [[[0.0] * A for _ in range(S)] for _ in range(n)]  # Q_i(s, a)
+    g = torch.Generator().manual_seed(5)
+    for _ in range(100):
+        s, s2 = torch.randint(0, S, (2, n), generator=g).tolist()
+        a = torch.randint(0, A, (n,), generator=g).tolist()
+        r = (torch.randn(n, generator=g) * 5).tolist()
+        V = [max(reference[j][s2[j]]) for j in range(n)]
+        y = [r[i] + gamma * sum(f[i][j] * V[j] for j in range(n)) for i in range(n)]
+        for i in range(n):
+            q = reference[i][s[i]][a[i]]
+            reference[i][s[i]][a[i]] = (1 - alpha) * q + alpha * y[i]
+        update.step(transition([s], [a], [r], [s2]))
+    assert torch.allclose(table.table.data, torch.tensor(reference), atol=1e-4)
 
 
-def test_correlation_matrices():
-    assert torch.allclose(uniform(4), torch.full((4, 4), 0.25))
-    f = self_weighted(3, 0.6)
-    assert torch.allclose(f, torch.tensor([[0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]]))
-    assert self_weighted(1, 0.3).tolist() == [[1.0]]
-    with pytest.raises(ValueError, match="sum to 1"):
-        StaticCorrelation(torch.tensor([[0.5, 0.2], [0.5, 0.5]]))
-    with pytest.raises(ValueError, match="non-negative"):
-        check_row_stochastic(torch.tensor([[1.5, -0.5], [0.5, 0.5]]))
-    with pytest.raises(ValueError, match="unknown correlation 'bogus'"):
-        make_correlation("bogus", 2)
-    # Any row-stochastic matrix is accepted.
-    m = torch.rand(5, 5)
-    StaticCorrelation(m / m.sum(-1, keepdim=True))
-
-
-def test_bad_hyper_parameters_are_rejected():
-    table = QTable(2, 3, 4)
-    with pytest.raises(ValueError, match="gamma"):
-        MultiQLoss(table, make_correlation("uniform", 2), gamma=1.0)
-    with pytest.raises(ValueError, match="waiting"):
-        MultiQLoss(table, make_correlation("uniform", 2), gamma=0.9, waiting="sleep")
-    loss = MultiQLoss(table, make_correlation("uniform", 2), gamma=0.9)
-    with pytest.raises(ValueError, match="alpha"):
-        TabularQUpdate(loss, alpha=0.0)
+def test_multiqloss_is_the_dcm_loss():
+    assert MultiQLoss is DCMLoss
 
 
 def test_vdn_by_hand():
@@ -273,7 +235,7 @@ def test_dcm_with_neighbors_uses_the_next_positions():
     q = [[[0.0], [4.0]], [[0.0], [8.0]]]
     table = QTable(2, 2, 1)
     table.table.data.copy_(torch.tensor(q))
-    loss = MultiQLoss(table, make_correlation("neighbors", 2, radius=1.0), gamma=0.5)
+    loss = DCMLoss(table, make_correlation("neighbors", 2, radius=1.0), gamma=0.5)
     t = transition([[0, 0]], [[0, 0]], [[0.0, 0.0]], [[1, 1]])
     far = t._replace(next_position=torch.tensor([[[0, 0], [9, 9]]]))
     near = t._replace(next_position=torch.tensor([[[0, 0], [0, 1]]]))
@@ -287,7 +249,7 @@ def test_dcm_with_neighbors_uses_the_next_positions():
 def test_float64_tables_update_exactly():
     table = QTable(1, 1, 2).double()
     table.table.data.copy_(torch.tensor([[[0.0, 10.0]]], dtype=torch.float64))
-    loss = MultiQLoss(table, make_correlation("identity", 1).double(), gamma=0.0)
+    loss = DCMLoss(table, make_correlation("identity", 1).double(), gamma=0.0)
     update = TabularQUpdate(loss, alpha=0.5, beta=0.1)
     t = transition([[0], [0]], [[0], [1]], [[10.0], [0.0]], [[0], [0]])
     update.step(t._replace(reward=t.reward.double()))
@@ -332,7 +294,21 @@ def test_mix_is_the_matrix_product(matrix):
     corr = StaticCorrelation(matrix)
     assert (corr.form is None) == (not _exchangeable(corr.matrix))
     x = torch.randn(5, 4)
-    assert torch.allclose(corr.mix(x), x @ corr.matrix.T, atol=1e-6)
+    f = corr()  # [n, n]
+    assert torch.allclose(mix(f, x, corr.form), x @ f.T, atol=1e-6)
+    assert torch.equal(mix(f, x), apply_matrix(f, x))  # without the form: the product itself
+    if corr.form is not None:  # the named fast path is what mix uses for this form
+        assert torch.equal(mix(f, x, corr.form), exchangeable_mix(x, *corr.form))
+
+
+def test_the_fast_path_equals_the_matrix_product_for_every_exchangeable_form():
+    """a I + b 11^T for many (a, b), batched, in float64: the O(n) path is the matrix product."""
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 2, 3, 8, 17):
+        for a, b in ((0.0, 1.0 / n), (1.0, 0.0), (0.3, 0.7 / n), (0.9, 0.1 / n)):
+            f = a * torch.eye(n, dtype=torch.float64) + b * torch.ones(n, n, dtype=torch.float64)
+            x = torch.randn(6, n, generator=g, dtype=torch.float64) * 100
+            assert torch.allclose(exchangeable_mix(x, a, b), x @ f.T, rtol=1e-12, atol=1e-10)
 
 
 def _exchangeable(matrix):
@@ -345,11 +321,11 @@ def test_a_loaded_matrix_gets_its_own_form():
     corr.load_state_dict(StaticCorrelation(torch.eye(3)).state_dict())
     assert corr.form == (1.0, 0.0)
     x = torch.randn(2, 3)
-    assert torch.equal(corr.mix(x), x)
+    assert torch.equal(mix(corr(), x, corr.form), x)
 
 
 class _MatrixOnly(torch.nn.Module):
-    """A correlation that only returns its matrix (no ``mix``), as user code may write."""
+    """A correlation that only returns its matrix (no ``form``), as user code may write."""
 
     def __init__(self, matrix):
         super().__init__()
@@ -370,7 +346,7 @@ def test_a_correlation_without_mix_gives_the_same_targets(waiting):
         torch.rand(6, generator=g) < 0.3,  # terminated
         torch.rand(6, 3, generator=g) < 0.4,  # waiting
     )
-    fast = MultiQLoss(QTable(3, 5, 4), StaticCorrelation(matrix), gamma=0.9, waiting=waiting)
-    plain = MultiQLoss(QTable(3, 5, 4), _MatrixOnly(matrix), gamma=0.9, waiting=waiting)
+    fast = DCMLoss(QTable(3, 5, 4), StaticCorrelation(matrix), gamma=0.9, waiting=waiting)
+    plain = DCMLoss(QTable(3, 5, 4), _MatrixOnly(matrix), gamma=0.9, waiting=waiting)
     (d_fast, u_fast), (d_plain, u_plain) = fast.td_error(*args), plain.td_error(*args)
     assert torch.allclose(d_fast, d_plain, atol=1e-5) and torch.equal(u_fast, u_plain)

@@ -1,35 +1,125 @@
-"""scripts/reproduce_paper.py --quick: every experiment, figure and the report, end to end."""
+"""scripts/reproduce_paper.py: the plan of ``--quick``, then every experiment, figure and the
+report end to end on shorter runs, in this process (the runs in the script's pool of two)."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import json
+import re
+from collections import Counter, defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+import torch
+from helpers import load_script
+
+from dcm_torchrl.compose import compose_config
+from dcm_torchrl.stats import final_value
+
+rp = load_script("reproduce_paper")
+PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def test_quick_reproduction_writes_figures_and_report(tmp_path):
+def test_the_quick_and_the_full_plan():
+    plan = rp.make_plan(quick=True, seeds=None, extra=["algo.gamma=0.8"])
+    assert (plan.seeds, plan.moving_steps, plan.box_steps, plan.robots) == (2, 600, 600, (2, 4, 8))
+    assert Counter(job.experiment for job in plan.jobs) == {
+        "fig7": 2 * 4 * 3,  # seeds x (3 learners + the chaser) x robot counts
+        "box_paper": 2 * 4,  # seeds x (3 learners + BFS)
+        "box_tuned": 2 * 3,  # seeds x 3 learners
+    }
+    assert len(set(plan.jobs)) == len(plan.jobs) == 38
+    for job in plan.jobs:
+        o = dict(item.split("=", 1) for item in job.overrides)
+        assert job.overrides[-1] == "algo.gamma=0.8"  # the command line's overrides come last
+        assert o["progress"] == "false" and o["eval_interval"] == "0" and o["total_steps"] == "600"
+        assert o["algo"] in (*rp.ALGOS, "reference") and o["seed"] in ("0", "1")
+        if job.experiment == "fig7":
+            assert o["env"] == "moving_target" and o["num_envs"] == "1"
+            assert o["robots"] in ("2", "4", "8") and "preset" not in o
+        else:
+            assert o["env"] == "box_pushing" and o["robots"] == "2" and "num_envs" not in o
+            paper = job.experiment == "box_paper" and o["algo"] != "reference"
+            assert o.get("preset") == ("paper" if paper else None)
+            assert job.experiment == "box_paper" or o["algo"] != "reference"
+    full = rp.make_plan(quick=False, seeds=None, extra=[])
+    assert (full.seeds, full.moving_steps, full.box_steps, len(full.jobs)) == (3, 30000, 30000, 57)
+    assert rp.make_plan(quick=True, seeds=1, extra=[], steps=200).moving_steps == 200
+
+
+def _summaries(runs: Path) -> dict[tuple, list[dict]]:
+    """Every run's summary.json, by (experiment, robots, algo), in seed order."""
+    found = defaultdict(list)
+    for path in sorted(runs.rglob("summary.json")):
+        s = json.loads(path.read_text())
+        experiment = path.relative_to(runs).parts[0]
+        found[experiment, s["robots"], s["algo"]].append(s)
+    return {k: sorted(v, key=lambda s: s["seed"]) for k, v in found.items()}
+
+
+def _final(runs: list[dict]) -> float:
+    """The mean over seeds of each run's final value (the last 20 % of its success curve)."""
+    finals = [final_value(s["history"][s["success_metric"]], rp.TAIL_FRACTION) for s in runs]
+    return sum(finals) / len(finals)
+
+
+def _curves(runs: list[dict], key: str, dtype=torch.float32) -> torch.Tensor:
+    """``[seeds, windows]``; a window without data (null) is NaN."""
+    rows = [[float("nan") if v is None else v for v in r["history"][key]] for r in runs]
+    return torch.tensor(rows, dtype=dtype)
+
+
+def test_reproduction_end_to_end(tmp_path, capsys):
     out, runs = tmp_path / "docs", tmp_path / "runs"
-    subprocess.run(
-        [
-            sys.executable,
-            "scripts/reproduce_paper.py",
-            "--quick",
-            "--out",
-            str(out),
-            "--runs",
-            str(runs),
-        ],
-        cwd=ROOT,
-        check=True,
-        timeout=900,
-        capture_output=True,
-    )
+    argv = ["--quick", "--steps", "200", "--out", str(out), "--runs", str(runs), "log_interval=20"]
+    assert rp.main(argv) == 0
     for name in ("fig2_fig3_dq.png", "fig4_tasks.png", "fig7_captures.png"):
         png = (out / "figures" / "reproduction" / name).read_bytes()
-        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, name
+        assert png[:8] == PNG and len(png) > 10_000, name
+
+    # Every job of the plan trained, into train.py's layout below <runs>/quick/<experiment>/.
+    plan = rp.make_plan(quick=True, seeds=None, extra=["log_interval=20"], steps=200)
+    for job in plan.jobs:
+        run_dir = Path(
+            runs, "quick", job.experiment, *compose_config(job.overrides).run_dir.parts[1:]
+        )
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["completed"] and summary["steps"] == 200
+        assert summary["history"]["step"] == list(range(20, 201, 20))  # 10 windows
+    assert len(list(runs.rglob("summary.json"))) == len(plan.jobs) == 38
+    assert f"[38/38] {runs / 'quick'}" in capsys.readouterr().out
+
+    # The report states what the summaries say.
     report = (out / "reproduction.md").read_text()
+    assert report.startswith("# Reproduction of the paper's experiments")
+    assert "`python scripts/reproduce_paper.py --quick --steps 200 log_interval=20`" in report
+    assert "(2 seeds per curve; moving target 200 steps" in report and "38 runs in" in report
     assert "| paper says | measured here | agree? |" in report
-    assert "Fig. 7, 8 robots" in report and "Fig. 3: mean dQ of the push phase" in report
-    assert len(list(runs.rglob("summary.json"))) == 38
+    s = _summaries(runs / "quick")
+    assert all(len(v) == 2 for v in s.values()) and len(s) == 12 + 4 + 3
+    for n in (2, 4, 8):
+        dcm, iql, chaser = (_final(s["fig7", n, a]) for a in ("dcm", "iql", "reference"))
+        row = re.search(rf"\| Fig\. 7, {n} robots: captures low at first.*", report).group(0)
+        assert f"final {dcm:.1f} per 1000 steps (chaser {chaser:.1f})" in row
+        mean = _curves(s["fig7", n, "dcm"], "captures_per_1000_steps", torch.float64).mean(0)
+        steps = s["fig7", n, "dcm"][0]["history"]["step"]
+        half = next((t for t, v in zip(steps, mean.tolist(), strict=True) if v >= dcm / 2), None)
+        assert f"half its final level at step {half}," in row
+        tail = mean[-max(2, len(mean) // 5) :]  # the last 20 %, at least two windows
+        oscillation = (tail.std() / tail.mean().clamp_min(1e-9)).item()
+        verdict = "yes" if oscillation < 0.1 else "no"
+        assert (
+            f"| Fig. 7, {n} robots: converged with small oscillations | relative std of the last "
+            f"20 % of the mean curve: {oscillation:.2f} | {verdict} |"
+        ) in report
+        helps = "yes" if dcm > 1.02 * iql else "no"
+        assert f"| final DCM {dcm:.1f} vs IQL {iql:.1f} | {helps} |" in report
+    for fig, phase in ((2, "search"), (3, "push")):
+        curves = _curves(s["box_paper", 2, "dcm"], f"{phase}/dq_abs_mean")
+        first, last = curves[:, :2].nanmean().item(), curves[:, -2:].nanmean().item()
+        row = re.search(rf"\| Fig\. {fig}: mean dQ of the {phase} phase.*", report).group(0)
+        assert f"DCM mean abs dQ {first:.1f} in the first windows, {last:.1f} in the last" in row
+    box = re.search(r"\| Fig\. 4 / text.*", report).group(0)
+    paper, bfs = _final(s["box_paper", 2, "dcm"]), _final(s["box_paper", 2, "reference"])
+    tuned = _final(s["box_tuned", 2, "dcm"])
+    assert f"DCM finishes {paper:.1f} tasks per 1000 steps at the end (BFS {bfs:.1f})" in box
+    assert f"with the tuned default {tuned:.1f} |" in box
+    assert bfs > 0  # the BFS policy finishes tasks even in 200 steps: the column compares

@@ -3,26 +3,14 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from helpers import config
 
 from dcm_torchrl.envs import BoxPushingEnv, MovingTargetEnv
 from dcm_torchrl.rng import CounterRNG, env_keys, mix32
-from dcm_torchrl.train import CONFIG_DIR
 from dcm_torchrl.trainer import Trainer
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def config(*overrides):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return OmegaConf.to_object(compose("config", overrides=["progress=false", *overrides]))
 
 
 # ---------------------------------------------------------------------------- the RNG
@@ -133,10 +121,8 @@ def test_a_run_inside_runs_matches_the_run_trained_alone(overrides):
     assert not torch.equal(together.learner.q_table.table[1], alone.learner.q_table.table)
 
 
-def test_runs_log_separately_in_the_standard_layout(tmp_path):
-    cmd = [
-        sys.executable,
-        str(ROOT / "train.py"),
+def test_runs_log_separately_in_the_standard_layout(tmp_path, train_py):
+    train_py(
         "robots=2",
         "num_envs=2",
         "total_steps=60",
@@ -145,8 +131,8 @@ def test_runs_log_separately_in_the_standard_layout(tmp_path):
         "progress=false",
         "seed=5",
         "runs=3",
-    ]
-    subprocess.run(cmd, cwd=tmp_path, check=True, timeout=300)
+        cwd=tmp_path,
+    )
     base = tmp_path / "runs/moving_target/robots_2/dcm/num_envs=2,total_steps=60"
     for seed in (5, 6, 7):
         summary = json.loads((base / f"seed_{seed}/summary.json").read_text())

@@ -1,4 +1,8 @@
-"""The real entry point: runs, files, TensorBoard events, learning, interruption."""
+"""The real entry point: runs, files, TensorBoard events, learning, interruption.
+
+``python train.py`` runs in this process (the ``train_py`` fixture: Hydra's own main on
+``sys.argv``), except for Ctrl-C, which needs a process of its own to interrupt.
+"""
 
 from __future__ import annotations
 
@@ -11,19 +15,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import multirun
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
+from helpers import ROOT, config, registered
 
-from dcm_torchrl.train import CONFIG_DIR
 from dcm_torchrl.trainer import Trainer
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def config(*overrides):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return OmegaConf.to_object(compose("config", overrides=["progress=false", *overrides]))
 
 
 def read_scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
@@ -34,19 +28,18 @@ def read_scalars(run_dir: Path) -> dict[str, list[tuple[int, float]]]:
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
 
 
-def test_train_py_writes_a_complete_run(tmp_path):
+def test_train_py_writes_a_complete_run(tmp_path, train_py):
     run_dir = tmp_path / "run"
-    cmd = [
-        sys.executable,
-        "train.py",
+    train_py(
         "robots=2",
         "num_envs=8",
         "total_steps=600",
         "log_interval=200",
+        "eval_steps=50",
+        "eval_envs=2",
         "progress=false",
         f"hydra.run.dir={run_dir}",
-    ]
-    subprocess.run(cmd, cwd=ROOT, check=True, timeout=300)
+    )
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["completed"] and summary["steps"] == 600 and not summary["interrupted"]
     assert summary["history"]["step"] == [200, 400, 600]
@@ -62,50 +55,42 @@ def test_train_py_writes_a_complete_run(tmp_path):
     ]:
         assert tag in scalars, tag
     assert [s for s, _ in scalars["train/captures_per_1000_steps"]] == [200, 400, 600]
+    assert [s for s, _ in scalars["eval/captures_per_1000_steps"]] == [600]  # the final one
     table = torch.load(run_dir / "qtable.pt")["table"]
     assert table.shape == (2, 362, 4) and table.abs().sum() > 0
     assert table[:, 361].abs().sum() == 0  # frozen holders: the holding state is never updated
     assert "robots: 2" in (run_dir / "config.yaml").read_text()
 
 
-def test_default_layout_and_overwrite(tmp_path):
-    cmd = [
-        sys.executable,
-        str(ROOT / "train.py"),
+def test_default_layout_and_overwrite(tmp_path, train_py):
+    args = [
         "robots=1",
         "num_envs=2",
         "total_steps=50",
         "log_interval=25",
+        "eval_interval=0",
         "progress=false",
         "seed=3",
     ]
     for _ in range(2):
-        subprocess.run(cmd, cwd=tmp_path, check=True, timeout=300)
+        train_py(*args, cwd=tmp_path)
     run_dir = tmp_path / "runs/moving_target/robots_1/dcm/num_envs=2,total_steps=50/seed_3"
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["label"] == "dcm[num_envs=2,total_steps=50]"
     assert (
         len(list(run_dir.glob("events.out.tfevents.*"))) == 1
     )  # the first run's events were replaced
-    err = subprocess.run(
-        [*cmd, "exists=error"], cwd=tmp_path, timeout=300, capture_output=True, text=True
-    )
-    assert err.returncode != 0 and "already holds a run" in err.stderr
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        train_py(*args, "exists=error", cwd=tmp_path)
 
 
-def test_bad_value_fails_before_training(tmp_path):
-    out = subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), "algo.alpha=2"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert out.returncode != 0
-    assert "algo.alpha=2.0 is not allowed; it must be in (0, 1]" in out.stderr
-    assert not (
-        tmp_path / "runs" / "moving_target" / "robots_8" / "dcm" / "seed_0" / "summary.json"
-    ).exists()
+def test_bad_value_fails_before_training(tmp_path, train_py):
+    with pytest.raises(ValueError) as err:
+        train_py("algo.alpha=2", cwd=tmp_path)
+    assert "algo.alpha=2.0 is not allowed; it must be in (0, 1]" in str(err.value)
+    # Hydra made the run directory; nothing of a run was written into it.
+    assert not list(tmp_path.rglob("summary.json")) and not list(tmp_path.rglob("events.*"))
+    assert not list(tmp_path.rglob("qtable.pt"))
 
 
 def test_ctrl_c_keeps_finished_work(tmp_path):
@@ -140,7 +125,13 @@ def test_ctrl_c_keeps_finished_work(tmp_path):
 def test_two_robots_learn_to_capture(algo):
     """A real learning check: captures per 1000 steps rise well above the first window."""
     cfg = config(
-        f"algo={algo}", "robots=2", "num_envs=16", "total_steps=3000", "log_interval=500", "seed=1"
+        f"algo={algo}",
+        "robots=2",
+        "num_envs=16",
+        "total_steps=2000",
+        "log_interval=500",
+        "eval_interval=0",
+        "seed=1",
     )
     summary = Trainer(cfg).train(run_dir=None)
     curve = summary["history"]["captures_per_1000_steps"]
@@ -149,7 +140,7 @@ def test_two_robots_learn_to_capture(algo):
 
 
 def test_training_is_reproducible():
-    cfg = config("robots=2", "num_envs=4", "total_steps=300", "log_interval=100")
+    cfg = config("robots=2", "num_envs=4", "total_steps=300", "log_interval=100", "eval_interval=0")
     a, b = Trainer(cfg), Trainer(cfg)
     a.train(), b.train()
     assert torch.equal(a.learner.q_table.table, b.learner.q_table.table)
@@ -157,31 +148,37 @@ def test_training_is_reproducible():
 
 def test_absolute_observation_trains():
     cfg = config(
-        "robots=2", "num_envs=8", "total_steps=200", "log_interval=100", "env.observation=absolute"
+        "robots=2",
+        "num_envs=8",
+        "total_steps=200",
+        "log_interval=100",
+        "eval_steps=20",
+        "eval_envs=2",
+        "env.observation=absolute",
     )
     trainer = Trainer(cfg)
     trainer.train()
     assert trainer.learner.q_table.table.shape == (2, 10_001, 4)
 
 
-def test_every_algorithm_on_every_env_through_train_py(tmp_path):
-    from dcm_torchrl.config import ALGO_CONFIGS, ENV_CONFIGS
-
-    algos, envs = ",".join(sorted(ALGO_CONFIGS)), ",".join(sorted(ENV_CONFIGS))
+def test_every_algorithm_on_every_env_through_train_py(tmp_path, train_py):
+    algos, envs = registered("algo"), registered("env")  # every schema the package registers
     sweep = tmp_path / "sweep"
-    multirun(
-        sweep,
-        f"algo={algos}",
-        f"env={envs}",
+    train_py(
+        "-m",
+        f"algo={','.join(algos)}",
+        f"env={','.join(envs)}",
         "robots=2",
         "num_envs=2",
         "total_steps=30",
         "log_interval=10",
+        "eval_steps=20",
+        "eval_envs=2",
+        "progress=false",
+        f"hydra.sweep.dir={sweep}",
     )
     summaries = [json.loads(p.read_text()) for p in sweep.rglob("summary.json")]
-    assert {(s["algo"], s["env"]) for s in summaries} == {
-        (a, e) for a in ALGO_CONFIGS for e in ENV_CONFIGS
-    }
+    assert {(s["algo"], s["env"]) for s in summaries} == {(a, e) for a in algos for e in envs}
     assert all(s["completed"] and s["history"]["step"] == [10, 20, 30] for s in summaries)
 
 
@@ -241,14 +238,14 @@ def test_a_diverging_update_is_reported(recwarn):
         "algo.step=per_robot",
         "robots=8",
         "num_envs=8",
-        "total_steps=3000",
-        "log_interval=500",
+        "total_steps=500",
+        "log_interval=250",
         "eval_interval=0",
     )
     summary = Trainer(cfg).train()
-    assert summary["diverged_at"] is not None
+    assert summary["diverged_at"] == 250  # not finite at the first check already
     assert any("diverged" in str(w.message) for w in recwarn)
-    stable = Trainer(
+    stable = Trainer(  # runs 4 times as long as the divergence above took
         config(
             "algo=vdn",
             "robots=8",

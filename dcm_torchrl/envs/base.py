@@ -28,34 +28,20 @@ clock; :meth:`get_env_state` / :meth:`set_env_state` save and restore it exactly
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from dcm_torchrl.compiled import host_read_is_free
 from dcm_torchrl.envs import grid
 from dcm_torchrl.rng import CounterRNG, env_keys
+from dcm_torchrl.transition import Transition
 
 State = dict[str, torch.Tensor]
-
-
-class Transition(NamedTuple):
-    """One batched joint step, as the learners consume it (lean path).
-
-    Shapes: ``B`` environments, ``n`` robots.
-    """
-
-    observation: torch.Tensor  # [B, n] int64 state index before the step
-    waiting: torch.Tensor  # [B, n] bool, robot took no part in the step (already waiting)
-    action: torch.Tensor  # [B, n] int64
-    reward: torch.Tensor  # [B, n] float
-    next_observation: torch.Tensor  # [B, n] int64, before any reset
-    next_waiting: torch.Tensor  # [B, n] bool
-    terminated: torch.Tensor  # [B] bool
-    truncated: torch.Tensor  # [B] bool
-    next_position: torch.Tensor  # [B, n, 2] int64
 
 
 def _where_env(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -89,6 +75,16 @@ class MultiRobotGridEnv(EnvBase):
     n_actions = grid.N_MOVES
     #: Stream ids of the env's draws (tasks may add their own above 100).
     STREAM_SPAWN = 1
+    #: The task's config dataclass: its fields are the constructor's task options, validated there.
+    Config: ClassVar[type]
+    #: Constructor options that size and seed the batch rather than describe the task.
+    RUN_OPTIONS: ClassVar[dict[str, Any]] = {
+        "n_robots": 2,
+        "num_envs": 1,
+        "device": "cpu",
+        "seed": None,
+        "n_runs": 1,
+    }
 
     def __init__(
         self,
@@ -107,8 +103,6 @@ class MultiRobotGridEnv(EnvBase):
             raise ValueError(f"n_robots must be >= 1, got {n_robots}")
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        if max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
         if n_runs < 1 or num_envs % n_runs:
             raise ValueError(f"num_envs={num_envs} must be a multiple of n_runs={n_runs} >= 1")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
@@ -128,6 +122,25 @@ class MultiRobotGridEnv(EnvBase):
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
+
+    @classmethod
+    def _split_options(cls, config, options: dict) -> tuple[Any, dict[str, Any]]:
+        """``(task config, run options)`` from a subclass constructor's arguments.
+
+        Task options are the fields of :attr:`Config` (given as ``config``, as keywords, or
+        both: keywords win) and are validated by it, so an env built directly and one built
+        from ``conf/env/*.yaml`` accept and reject exactly the same values.
+        """
+        run = {k: options.pop(k, v) for k, v in cls.RUN_OPTIONS.items()}
+        fields = {f.name for f in dataclasses.fields(cls.Config)} - {"name"}
+        unknown = sorted(set(options) - fields)
+        if unknown:
+            raise TypeError(
+                f"{cls.__name__} got unknown option(s) {unknown}; task options are "
+                f"{sorted(fields)}, run options {sorted(cls.RUN_OPTIONS)}"
+            )
+        config = dataclasses.replace(config if config is not None else cls.Config(), **options)
+        return config, run
 
     # ------------------------------------------------------------------ task hooks
     def _spawn(self) -> State:
@@ -285,8 +298,7 @@ class MultiRobotGridEnv(EnvBase):
         CUDA that read would be a sync, and in a compiled step a graph break, so both always
         reset "where done".
         """
-        eager_cpu = self.device.type == "cpu" and not torch.compiler.is_compiling()
-        if eager_cpu and not bool(done.any()):
+        if host_read_is_free(self.device) and not bool(done.any()):
             return
         self._reset_where(done)
 

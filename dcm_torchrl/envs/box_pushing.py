@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torchrl.data import Bounded
 
+from dcm_torchrl.checks import check
 from dcm_torchrl.envs import grid
 from dcm_torchrl.envs.base import MultiRobotGridEnv, State
 from dcm_torchrl.envs.layout import box_candidates, parse_layout
@@ -22,6 +25,31 @@ S.........
 ..........
 .........E
 """
+
+
+@dataclass
+class BoxPushingConfig:
+    """The task's options (``conf/env/box_pushing.yaml``); :class:`BoxPushingEnv` takes them."""
+
+    name: str = "box_pushing"
+    layout: str = DEFAULT_LAYOUT  # ASCII map: '#' wall, 'S' start, 'E' exit, '.' free
+    max_steps: int = 500  # truncate an episode after this many steps
+    step_reward: float = -1.0  # ordinary move, and a successful push
+    bump_reward: float = -90.0  # search: a move into a wall or off the grid (the robot stays)
+    find_reward: float = 180.0  # search: entering the box's cell
+    disagree_reward: float = -90.0  # push: the robots chose different directions
+    blocked_reward: float = -90.0  # push: all agreed, but a wall or the edge blocks the box
+    exit_reward: float = 180.0  # push: the box reaches the exit (the task is finished)
+    redraw_box: bool = False  # True: a new box cell every episode (else one per run)
+
+    def __post_init__(self):
+        check(
+            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
+        )
+        try:
+            box_candidates(parse_layout(self.layout))
+        except ValueError as err:
+            raise ValueError(f"env.layout is not a valid map: {err}") from None
 
 
 class BoxPushingEnv(MultiRobotGridEnv):
@@ -67,48 +95,26 @@ class BoxPushingEnv(MultiRobotGridEnv):
     STREAM_BOX = 101
     phase_names = ("search", "push")
 
-    def __init__(
-        self,
-        *,
-        n_robots: int = 2,
-        num_envs: int = 1,
-        layout: str = DEFAULT_LAYOUT,
-        max_steps: int = 500,
-        step_reward: float = -1.0,
-        bump_reward: float = -90.0,
-        find_reward: float = 180.0,
-        disagree_reward: float = -90.0,
-        blocked_reward: float = -90.0,
-        exit_reward: float = 180.0,
-        redraw_box: bool = False,
-        device: torch.device | str = "cpu",
-        seed: int | None = None,
-        n_runs: int = 1,
-    ):
-        self.map = parse_layout(layout)
+    Config = BoxPushingConfig
+
+    def __init__(self, config: BoxPushingConfig | None = None, **options):
+        config, run = self._split_options(config, options)
+        self.config = config
+        self.map = parse_layout(config.layout)
         H, W = self.map.height, self.map.width
         self.n_cells = H * W
         self.waiting_state = 2 * self.n_cells
-        self.step_reward, self.bump_reward, self.find_reward = (
-            float(step_reward),
-            float(bump_reward),
-            float(find_reward),
-        )
-        self.disagree_reward, self.blocked_reward = float(disagree_reward), float(blocked_reward)
-        self.exit_reward = float(exit_reward)
-        self.redraw_box = bool(redraw_box)
+        self.step_reward = float(config.step_reward)
+        self.bump_reward = float(config.bump_reward)
+        self.find_reward = float(config.find_reward)
+        self.disagree_reward = float(config.disagree_reward)
+        self.blocked_reward = float(config.blocked_reward)
+        self.exit_reward = float(config.exit_reward)
+        self.redraw_box = bool(config.redraw_box)
         self._draw_home = True
         self._fixed_home: torch.Tensor | None = None  # [R] box cell per run, set by adopt_layout
         super().__init__(
-            n_robots=n_robots,
-            num_envs=num_envs,
-            height=H,
-            width=W,
-            n_states=2 * self.n_cells + 1,
-            max_steps=max_steps,
-            device=device,
-            seed=seed,
-            n_runs=n_runs,
+            height=H, width=W, n_states=2 * self.n_cells + 1, max_steps=config.max_steps, **run
         )
         self.walls = self.map.walls.to(self.device)  # [H * W]
         self.candidates = box_candidates(self.map).to(self.device)  # [K] cells the box may use

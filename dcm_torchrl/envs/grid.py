@@ -18,7 +18,6 @@ N_MOVES = len(ACTION_NAMES)
 
 # (d_row, d_col) per action; index N_MOVES is "stay", used by the moving target.
 _DELTAS = ((-1, 0), (1, 0), (0, -1), (0, 1), (0, 0))
-STAY = N_MOVES
 
 
 def deltas(device: torch.device | str | None = None) -> torch.Tensor:

@@ -2,13 +2,39 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torchrl.data import Bounded
 
+from dcm_torchrl.checks import check, check_choice
 from dcm_torchrl.envs import grid
 from dcm_torchrl.envs.base import MultiRobotGridEnv, State
 
 OBSERVATIONS = ("relative", "absolute")
+
+
+@dataclass
+class MovingTargetConfig:
+    """The task's options (``conf/env/moving_target.yaml``); :class:`MovingTargetEnv` takes them."""
+
+    name: str = "moving_target"
+    grid_size: int = 10  # side of the square grid
+    max_steps: int = 500  # truncate an episode after this many steps
+    observation: str = "relative"  # "relative": target offset (361 states); "absolute": both cells
+    step_reward: float = -1.0  # reward of an ordinary move
+    bump_reward: float = -90.0  # reward of a move off the grid (the robot stays)
+    grab_reward: float = 180.0  # bonus for grabbing the target
+    target_moves: bool = True  # False: the target never moves (a sanity-check variant)
+
+    def __post_init__(self):
+        check(
+            self.grid_size >= 2, f"env.grid_size={self.grid_size} is not allowed; it must be >= 2"
+        )
+        check(
+            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
+        )
+        check_choice("env.observation", self.observation, OBSERVATIONS)
 
 
 class MovingTargetEnv(MultiRobotGridEnv):
@@ -53,47 +79,29 @@ class MovingTargetEnv(MultiRobotGridEnv):
     success_name = "captures"
     STREAM_TARGET_MOVE = 101
 
-    def __init__(
-        self,
-        *,
-        n_robots: int = 2,
-        num_envs: int = 1,
-        grid_size: int = 10,
-        max_steps: int = 500,
-        observation: str = "relative",
-        step_reward: float = -1.0,
-        bump_reward: float = -90.0,
-        grab_reward: float = 180.0,
-        target_moves: bool = True,
-        device: torch.device | str = "cpu",
-        seed: int | None = None,
-        n_runs: int = 1,
-    ):
-        if grid_size < 2:
-            raise ValueError(f"grid_size must be >= 2, got {grid_size}")
-        if observation not in OBSERVATIONS:
-            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    Config = MovingTargetConfig
+
+    def __init__(self, config: MovingTargetConfig | None = None, **options):
+        config, run = self._split_options(config, options)
+        self.config = config
+        grid_size, observation = config.grid_size, config.observation
         self.grid_size = grid_size
         self.observation_mode = observation
-        self.step_reward = float(step_reward)
-        self.bump_reward = float(bump_reward)
-        self.grab_reward = float(grab_reward)
-        self.target_moves = bool(target_moves)
+        self.step_reward = float(config.step_reward)
+        self.bump_reward = float(config.bump_reward)
+        self.grab_reward = float(config.grab_reward)
+        self.target_moves = bool(config.target_moves)
         n_cells = grid_size * grid_size
         if observation == "relative":
             self.holding_state = (2 * grid_size - 1) ** 2
         else:
             self.holding_state = n_cells * n_cells
         super().__init__(
-            n_robots=n_robots,
-            num_envs=num_envs,
             height=grid_size,
             width=grid_size,
             n_states=self.holding_state + 1,
-            max_steps=max_steps,
-            device=device,
-            seed=seed,
-            n_runs=n_runs,
+            max_steps=config.max_steps,
+            **run,
         )
 
     # ------------------------------------------------------------------ hooks

@@ -220,12 +220,6 @@ class _ActionSelector(TensorDictModuleBase):
         tensordict.set(self.out_keys[0], self.select(tensordict.get(self.in_keys[0])))
         return tensordict
 
-    def get_state(self) -> dict:
-        return {"counter": self.rng.counter}
-
-    def set_state(self, state: dict) -> None:
-        self.rng.counter = int(state["counter"])
-
 
 class BoltzmannPolicy(_ActionSelector):
     """``p(a | s) = exp(Q(s,a)/T) / sum_b exp(Q(s,b)/T)`` (paper eq. 15, T = 1 there).

@@ -27,6 +27,7 @@ class QTable(nn.Module):
         n_actions: actions per robot ``A``.
         init: initial value of every entry (the paper starts from 0).
         n_runs: number of independent runs ``R``, or None for one shared ``[n, S, A]`` table.
+        dtype: the table's dtype (default: torch's default dtype; the theory checks use float64).
     """
 
     def __init__(
@@ -36,6 +37,7 @@ class QTable(nn.Module):
         n_actions: int,
         init: float = 0.0,
         n_runs: int | None = None,
+        dtype: torch.dtype | None = None,
     ):
         super().__init__()
         self.n_agents, self.n_states, self.n_actions = n_agents, n_states, n_actions
@@ -45,7 +47,7 @@ class QTable(nn.Module):
             if n_runs is None
             else (n_runs, n_agents, n_states, n_actions)
         )
-        self.table = nn.Parameter(torch.full(shape, float(init)))  # [(R,) n, S, A]
+        self.table = nn.Parameter(torch.full(shape, float(init), dtype=dtype))  # [(R,) n, S, A]
         # First flat row of (run r, robot i): (r * n + i) * S, as [R, 1, n].
         base = torch.arange(self.n_runs * n_agents).view(self.n_runs, 1, n_agents) * n_states
         self.register_buffer("_row_base", base, persistent=False)  # [R, 1, n]

@@ -1,16 +1,29 @@
-"""Learning objectives: DCM-MultiQ targets, correlation matrices, the exact tabular step."""
+"""Learning objectives: DCM-MultiQ and VDN targets, correlation matrices, the exact tabular step."""
 
-from dcm_torchrl.objectives.correlation import CORRELATIONS, StaticCorrelation, make_correlation
-from dcm_torchrl.objectives.multiq import WAITING_MODES, MultiQLoss, MultiRobotTDLoss, VDNLoss
+from dcm_torchrl.objectives.common import WAITING_MODES, MultiRobotTDLoss
+from dcm_torchrl.objectives.correlation import (
+    CORRELATIONS,
+    NeighborCorrelation,
+    StaticCorrelation,
+    make_correlation,
+    mix,
+)
+from dcm_torchrl.objectives.dcm import DCMLoss, MultiQLoss
 from dcm_torchrl.objectives.tabular import TabularQUpdate
+from dcm_torchrl.objectives.vdn import VDN_STEPS, VDNLoss, vdn_entry_rate
 
 __all__ = [
     "CORRELATIONS",
+    "DCMLoss",
     "MultiQLoss",
     "MultiRobotTDLoss",
-    "VDNLoss",
+    "NeighborCorrelation",
     "StaticCorrelation",
     "TabularQUpdate",
+    "VDNLoss",
+    "VDN_STEPS",
     "WAITING_MODES",
     "make_correlation",
+    "mix",
+    "vdn_entry_rate",
 ]

@@ -6,12 +6,14 @@ DCM-MultiQ's target is ``y_i = R_i + gamma * sum_j f(i, j) V_j(s'_j)`` with ``f`
 robots' positions every step) fits the same slot as a fixed one: ``forward(position [B, n, 2])``
 returns ``[n, n]`` (static) or ``[B, n, n]`` (dynamic).
 
-The loss never needs ``f`` itself, only its product with the robots' values, ``mix(x)_i =
-sum_j f(i, j) x_j``. Computing that from the matrix costs ``O(n^2)`` per environment; the
-matrices the paper and the baselines use (uniform, identity, self-weighted) all have the form
-``a I + b 11^T``, for which ``mix(x) = a x + b sum(x)`` costs ``O(n)``, which keeps the cost of an
-agent-step flat in ``n`` (the paper's scalability claim). :class:`StaticCorrelation` detects that
-form; any other matrix is applied as a matrix product.
+The loss needs ``f`` only through its product with the robots' values, :func:`mix`:
+``mix(f, x)_i = sum_j f(i, j) x_j``. As a matrix product that costs ``O(n^2)`` per environment;
+the matrices the paper and the baselines use (uniform, identity, self-weighted) all have the form
+``a I + b 11^T``, for which the product is ``a x + b sum_j x_j`` (:func:`exchangeable_mix`),
+``O(n)``, which keeps the cost of an agent-step flat in ``n`` (the paper's scalability claim).
+A correlation module says which form its matrix has in its ``form`` attribute (``(a, b)``, or
+None for any other matrix); :class:`StaticCorrelation` detects it exactly, and a test holds the
+fast path equal to the matrix product.
 """
 
 from __future__ import annotations
@@ -38,24 +40,25 @@ def check_row_stochastic(matrix: torch.Tensor, atol: float = 1e-5) -> torch.Tens
     return matrix
 
 
-def uniform(n: int) -> torch.Tensor:
+def uniform(n: int, dtype: torch.dtype | None = None) -> torch.Tensor:
     """The paper's ``f(i, j) = 1/n``."""
-    return torch.full((n, n), 1.0 / n)
+    return torch.full((n, n), 1.0 / n, dtype=dtype)
 
 
-def identity(n: int) -> torch.Tensor:
+def identity(n: int, dtype: torch.dtype | None = None) -> torch.Tensor:
     """``f = I``: each robot bootstraps on its own value only (independent Q-learning)."""
-    return torch.eye(n)
+    return torch.eye(n, dtype=dtype)
 
 
-def self_weighted(n: int, weight: float) -> torch.Tensor:
-    """Own weight ``w`` on the diagonal, ``(1 - w) / (n - 1)`` elsewhere (the paper's future work)."""
-    if not 0.0 <= weight <= 1.0:
-        raise ValueError(f"self weight must be in [0, 1], got {weight}")
+def self_weighted(n: int, weight: float, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """Own weight ``w`` on the diagonal, ``(1 - w) / (n - 1)`` elsewhere (the paper's future work).
+
+    ``w`` in ``[0, 1]`` (validated by the algorithm config, ``algo.self_weight``).
+    """
     if n == 1:
-        return torch.ones(1, 1)
+        return torch.ones(1, 1, dtype=dtype)
     off = (1.0 - weight) / (n - 1)
-    return torch.full((n, n), off) + (weight - off) * torch.eye(n)
+    return torch.full((n, n), off, dtype=dtype) + (weight - off) * torch.eye(n, dtype=dtype)
 
 
 def apply_matrix(f: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -77,6 +80,27 @@ def exchangeable_form(matrix: torch.Tensor) -> tuple[float, float] | None:
     return float(diagonal[0]) - b, b
 
 
+def exchangeable_mix(x: torch.Tensor, a: float, b: float) -> torch.Tensor:
+    """The fast path of :func:`mix` for ``f = a I + b 11^T``: ``a x + b sum_j x_j``, ``[B, n]``."""
+    if b == 0.0:  # identity: no sum, so that a diverged robot does not spread NaN
+        return x if a == 1.0 else a * x
+    mean_part = b * x.sum(-1, keepdim=True)  # [B, 1]
+    if a == 0.0:  # uniform
+        return mean_part.expand_as(x)
+    return a * x + mean_part  # [B, n]
+
+
+def mix(f: torch.Tensor, x: torch.Tensor, form: tuple[float, float] | None = None) -> torch.Tensor:
+    """``sum_j f(i, j) x_j`` ``[B, n]`` for ``f`` ``[n, n]`` or ``[B, n, n]`` and ``x`` ``[B, n]``.
+
+    ``form=(a, b)`` states that ``f == a I + b 11^T`` (see :func:`exchangeable_form`); the product
+    is then :func:`exchangeable_mix`, ``O(n)`` instead of the matrix product's ``O(n^2)``.
+    """
+    if form is not None:
+        return exchangeable_mix(x, *form)
+    return apply_matrix(f, x)
+
+
 class StaticCorrelation(nn.Module):
     """A fixed row-stochastic matrix, kept as a buffer (saved with the learner's state)."""
 
@@ -94,41 +118,23 @@ class StaticCorrelation(nn.Module):
     def forward(self, position: torch.Tensor | None = None) -> torch.Tensor:
         return self.matrix  # [n, n]
 
-    def mix(self, x: torch.Tensor, position: torch.Tensor | None = None) -> torch.Tensor:
-        """``sum_j f(i, j) x_j`` ``[B, n]``; ``O(n)`` for ``f = a I + b 11^T``."""
-        if self.form is None:
-            return apply_matrix(self.matrix, x)
-        a, b = self.form
-        if b == 0.0:  # identity: no sum, so that a diverged robot does not spread NaN
-            return x if a == 1.0 else a * x
-        mean_part = b * x.sum(-1, keepdim=True)  # [B, 1]
-        if a == 0.0:  # uniform
-            return mean_part.expand_as(x)
-        return a * x + mean_part  # [B, n]
-
 
 def _refresh_form(module: StaticCorrelation, incompatible_keys) -> None:
     module.form = exchangeable_form(module.matrix)
 
 
-def mix(correlation: nn.Module, x: torch.Tensor, position: torch.Tensor | None) -> torch.Tensor:
-    """``sum_j f(i, j) x_j`` ``[B, n]`` for any correlation module.
-
-    Uses the module's own ``mix`` when it has one (the fast path), else the matrix it returns.
-    """
-    if hasattr(correlation, "mix"):
-        return correlation.mix(x, position)
-    return apply_matrix(correlation(position), x)
-
-
-def neighbors(position: torch.Tensor, radius: float) -> torch.Tensor:
+def neighbors(
+    position: torch.Tensor, radius: float, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
     """Row-normalised "within ``radius``" matrix ``[*B, n, n]`` from positions ``[*B, n, 2]``.
 
     ``f(i, j) = 1 / |N_i|`` for every robot ``j`` whose Euclidean distance to robot ``i`` is at
-    most ``radius`` (``N_i`` always contains ``i`` itself), else 0.
+    most ``radius`` (``N_i`` always contains ``i`` itself), else 0. Who is within ``radius`` is
+    decided exactly; ``dtype`` is the precision of the weights (float64 for the theory tool,
+    where float32's ``1/3`` would split a 3-robot cluster's eigenvalue 1 from the others).
     """
     diff = (position.unsqueeze(-2) - position.unsqueeze(-3)).float()  # [*B, n, n, 2]
-    within = (diff.pow(2).sum(-1) <= radius * radius).float()  # [*B, n, n], diagonal 1
+    within = (diff.pow(2).sum(-1) <= radius * radius).to(dtype)  # [*B, n, n], diagonal 1
     return within / within.sum(-1, keepdim=True)
 
 
@@ -139,10 +145,10 @@ class NeighborCorrelation(nn.Module):
     robots that are close, and therefore likely to interact, share their values.
     """
 
+    form = None  # no fixed structure: applied as a matrix product
+
     def __init__(self, n_agents: int, radius: float):
         super().__init__()
-        if radius < 0:
-            raise ValueError(f"radius must be >= 0, got {radius}")
         self.n_agents = n_agents
         self.radius = float(radius)
 
@@ -151,15 +157,15 @@ class NeighborCorrelation(nn.Module):
             raise ValueError("the neighbors correlation needs the robots' positions")
         return neighbors(position, self.radius)  # [B, n, n]
 
-    def mix(self, x: torch.Tensor, position: torch.Tensor | None = None) -> torch.Tensor:
-        return apply_matrix(self(position), x)  # [B, n]
-
 
 #: Registry: config name -> builder ``(n_agents, **options) -> Correlation``.
+#: ``dtype`` is the precision the matrix is computed in (StaticCorrelation stores float32).
 CORRELATIONS = {
-    "uniform": lambda n, **_: StaticCorrelation(uniform(n)),
-    "identity": lambda n, **_: StaticCorrelation(identity(n)),
-    "self": lambda n, self_weight=0.5, **_: StaticCorrelation(self_weighted(n, self_weight)),
+    "uniform": lambda n, dtype=None, **_: StaticCorrelation(uniform(n, dtype)),
+    "identity": lambda n, dtype=None, **_: StaticCorrelation(identity(n, dtype)),
+    "self": lambda n, self_weight=0.5, dtype=None, **_: StaticCorrelation(
+        self_weighted(n, self_weight, dtype)
+    ),
     "neighbors": lambda n, radius=2.0, **_: NeighborCorrelation(n, radius),
 }
 

@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import torch
 
-from dcm_torchrl.envs.base import Transition
+from dcm_torchrl.compiled import opaque_when_compiled
 from dcm_torchrl.modules.qtable import QTable
+from dcm_torchrl.transition import Transition
 
 
 class TabularQUpdate:
@@ -35,6 +36,7 @@ class TabularQUpdate:
             and owns ``q_network``, which must be a :class:`QTable`.
         alpha: learning rate in ``(0, 1]``.
         beta: learning rate for negative TD errors (hysteretic learning); ``None``: ``alpha``.
+            Both come validated from the algorithm's config dataclass.
         duplicates: whether several samples of one step can hit one entry (more than one
             environment per run). False spares the table-sized scratch memory of the mean
             rule; it is allocated on first need anyway.
@@ -43,10 +45,6 @@ class TabularQUpdate:
     def __init__(
         self, loss_module, alpha: float, beta: float | None = None, duplicates: bool = True
     ):
-        if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"alpha must be in (0, 1], got {alpha}")
-        if beta is not None and not 0.0 < beta <= 1.0:
-            raise ValueError(f"beta must be in (0, 1], got {beta}")
         table = loss_module.q_network
         if not isinstance(table, QTable):
             raise TypeError(f"TabularQUpdate needs a QTable, got {type(table).__name__}")
@@ -66,10 +64,6 @@ class TabularQUpdate:
         self._counts = torch.zeros(size, dtype=table.dtype, device=table.device)
         sums_size = size if self.beta is not None else 0  # only hysteresis sums the errors
         self._sums = torch.zeros(sums_size, dtype=table.dtype, device=table.device)
-
-    def flat_index(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Index of ``(run, robot, s, a)`` in the flattened table, ``[B, n]``."""
-        return self.table.rows(observation) * self.table.n_actions + action
 
     @torch.no_grad()
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
@@ -97,11 +91,7 @@ class TabularQUpdate:
         else:
             if self._counts is None:  # built with duplicates=False, yet given duplicates
                 self._allocate_scratch()
-            # Eager calls the scatter directly; a compiled step calls it as an opaque custom
-            # op, because inductor's scatter-add (a compare-and-swap loop per element on CPU)
-            # is several times slower than ATen's index_add_, while all around it fuses well.
-            scatter = _scatter_mean_op if torch.compiler.is_compiling() else _scatter_mean
-            dq, share = scatter(
+            dq, share = scatter_mean(
                 flat_table, self._counts, self._sums, *samples, self.alpha, self.beta
             )  # [B*n] each
         return {"dq": dq.view_as(delta), "share": share.view_as(delta)}  # [B, n] each
@@ -178,12 +168,15 @@ def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:
         scratch.index_fill_(0, index, 0.0)
 
 
-# The same function, registered as an op with a fixed schema that inductor calls as a black box.
-_scatter_mean_op = torch.library.custom_op(
-    "dcm_torchrl::scatter_mean_", _scatter_mean, mutates_args=("flat_table", "counts", "sums")
-)
-
-
-@_scatter_mean_op.register_fake
-def _(flat_table, counts, sums, index, q_old, delta, weight, alpha, beta):
+def _scatter_mean_shapes(flat_table, counts, sums, index, q_old, delta, weight, alpha, beta):
     return torch.empty_like(delta), torch.empty_like(delta)
+
+
+#: :func:`_scatter_mean`, called as an opaque op by a compiled step: inductor's CPU scatter-add (a
+#: compare-and-swap loop per element) is several times slower than ATen's ``index_add_``.
+scatter_mean = opaque_when_compiled(
+    "dcm_torchrl::scatter_mean_",
+    _scatter_mean,
+    mutates_args=("flat_table", "counts", "sums"),
+    fake=_scatter_mean_shapes,
+)

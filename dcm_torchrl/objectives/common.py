@@ -1,15 +1,11 @@
-"""Per-robot TD objectives as TorchRL ``LossModule``s: DCM-MultiQ (paper eq. 2-3) and VDN.
+"""What every per-robot TD loss shares: keys, waiting robots, the loss reduction.
 
-For a joint transition of ``n`` robots, robot i's target is
-
-    V_j     = max_a Q_j(s'_j, a)                                   # [B, n]
-    y_i     = R_i + gamma * (1 - terminated) * sum_j f(i, j) V_j   # [B, n]
-    delta_i = y_i - Q_i(s_i, a_i)                                  # TD error, [B, n]
-
-with ``f`` the correlation matrix (uniform ``1/n`` in the paper; ``f = I`` is independent
-Q-learning). ``forward`` returns the semi-gradient loss ``0.5 * delta^2`` for gradient-based
-approximators; :class:`~dcm_torchrl.objectives.tabular.TabularQUpdate` applies the exact tabular
-step ``Q <- Q + alpha * delta`` = ``(1 - alpha) Q + alpha y`` from the same :meth:`td_error`.
+For a joint transition of ``n`` robots, robot i's TD error is ``delta_i = y_i - Q_i(s_i, a_i)``;
+the algorithms differ only in the target ``y_i`` (:mod:`~dcm_torchrl.objectives.dcm`,
+:mod:`~dcm_torchrl.objectives.vdn`). ``forward`` returns the semi-gradient loss ``0.5 * delta^2``
+for gradient-based approximators; :class:`~dcm_torchrl.objectives.tabular.TabularQUpdate` applies
+the exact tabular step ``Q <- Q + alpha * delta`` = ``(1 - alpha) Q + alpha y`` from the same
+:meth:`~MultiRobotTDLoss.td_error`.
 
 Robots that wait (hold the target, or wait at the box) take no part in a step. The paper does not
 say how they enter the update, and the choice decides whether DCM learns at all, so it is explicit:
@@ -32,8 +28,6 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
 
-from dcm_torchrl.objectives.correlation import mix
-
 WAITING_MODES = ("frozen", "excluded", "learn")
 
 
@@ -49,6 +43,9 @@ class MultiRobotTDLoss(LossModule):
             (a :class:`~dcm_torchrl.modules.QTable`, or a network with the same signature).
         gamma: discount factor in ``[0, 1)``.
         waiting: how waiting robots take part, one of ``"frozen"``, ``"excluded"``, ``"learn"``.
+
+    The values are not checked here: they come validated from the algorithm's config dataclass
+    (:mod:`dcm_torchrl.config`), the one place that says what is allowed.
         waiting_reward: the reward of a waiting robot under ``waiting="learn"``.
     """
 
@@ -85,10 +82,6 @@ class MultiRobotTDLoss(LossModule):
         waiting_reward: float = -1.0,
     ):
         super().__init__()
-        if not 0.0 <= gamma < 1.0:
-            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
-        if waiting not in WAITING_MODES:
-            raise ValueError(f"waiting must be one of {WAITING_MODES}, got {waiting!r}")
         self.q_network = q_network
         self.gamma = float(gamma)
         self.waiting = waiting
@@ -157,82 +150,3 @@ class MultiRobotTDLoss(LossModule):
         mask = update.to(delta.dtype)
         loss = 0.5 * (delta.pow(2) * mask).sum() / mask.sum().clamp_min(1.0)
         return TensorDict({"loss_value": loss, "td_error": delta.detach()}, batch_size=[])
-
-
-class MultiQLoss(MultiRobotTDLoss):
-    """DCM-MultiQ (and, with ``f = I``, independent Q-learning) over per-robot Q values.
-
-    ``y_i = R_i + gamma * (1 - terminated) * sum_j f(i, j) V_j(s'_j)``, ``delta_i = y_i - Q_i``.
-
-    Args:
-        q_network: maps local states ``[*B, n]`` to action values ``[*B, n, A]``.
-        correlation: module returning ``f`` as ``[n, n]`` or ``[B, n, n]`` from positions;
-            a ``mix(x, position)`` method, if it has one, computes ``sum_j f(i, j) x_j``
-            without the matrix (see :mod:`dcm_torchrl.objectives.correlation`).
-        gamma, waiting, waiting_reward: see :class:`MultiRobotTDLoss`.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from dcm_torchrl.modules import QTable
-        >>> from dcm_torchrl.objectives.correlation import StaticCorrelation, uniform
-        >>> loss = MultiQLoss(QTable(2, 5, 4), StaticCorrelation(uniform(2)), gamma=0.9)
-        >>> td = TensorDict({
-        ...     ("agents", "observation"): torch.tensor([[0, 1]]),
-        ...     ("agents", "action"): torch.tensor([[2, 3]]),
-        ...     ("agents", "waiting"): torch.zeros(1, 2, dtype=torch.bool),
-        ...     ("next", "agents", "observation"): torch.tensor([[1, 2]]),
-        ...     ("next", "agents", "reward"): torch.tensor([[[-1.0], [179.0]]]),
-        ...     ("next", "agents", "waiting"): torch.tensor([[False, True]]),
-        ...     ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
-        ... }, batch_size=[1])
-        >>> loss(td)["loss_value"]
-        tensor(8010.5000, grad_fn=<DivBackward0>)
-    """
-
-    def __init__(self, q_network: nn.Module, correlation: nn.Module, **kwargs):
-        super().__init__(q_network, **kwargs)
-        self.correlation = correlation
-
-    def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
-        reward, acting, update = self._waiting_rules(reward, waiting)
-        next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
-        f = self.correlation
-        if self.waiting == "excluded":  # each row of f renormalised over the acting robots
-            weight = acting.to(next_value.dtype)  # [B, n]
-            tiny = torch.finfo(weight.dtype).tiny
-            mixed = mix(f, weight * next_value, next_position)
-            mixed = mixed / mix(f, weight, next_position).clamp_min(tiny)
-        else:
-            mixed = mix(f, next_value, next_position)  # sum_j f(i,j) V_j, [B, n]
-        not_done = (~terminated).unsqueeze(-1).to(reward.dtype)  # [B, 1]
-        target = reward + self.gamma * not_done * mixed  # y_i, [B, n]
-        return target - q_taken, update
-
-
-class VDNLoss(MultiRobotTDLoss):
-    """Value decomposition (Sunehag et al., 2018): ``Q_tot = sum_i Q_i(s_i, a_i)``.
-
-    One TD error for the team, shared by every robot:
-
-        delta = sum_i R_i + gamma * (1 - terminated) * sum_j V_j(s'_j) - sum_j Q_j(s_j, a_j)
-
-    Under ``waiting="excluded"`` the waiting robots are left out of both sums; under ``frozen``
-    they stay in (their waiting-state values are 0) but are not updated.
-
-    The gradient of ``0.5 * delta^2`` moves every ``Q_j`` by the same ``delta``; in the tabular
-    step each robot's entry moves by ``alpha * delta``, so ``Q_tot`` moves by ``n * alpha * delta``
-    (see ``VDNConfig.step`` for the stable default).
-    """
-
-    def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
-        reward, acting, update = self._waiting_rules(reward, waiting)
-        member = acting.to(reward.dtype) if self.waiting == "excluded" else torch.ones_like(reward)
-        next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
-        not_done = (~terminated).to(reward.dtype)  # [B]
-        delta = (
-            (reward * member).sum(-1)
-            + self.gamma * not_done * (next_value * member).sum(-1)
-            - (q_taken * member).sum(-1)
-        )  # [B] the team's TD error
-        return delta.unsqueeze(-1).expand_as(q_taken), update

@@ -1,0 +1,101 @@
+"""Everything ``compile=true`` needs from the rest of the package, in one place.
+
+``Trainer.joint_step`` is traced by ``torch.compile(fullgraph=True, dynamic=False)`` into one graph
+that must never recompile. Eager code is free to keep host-side shortcuts; a graph is not. The
+four places where the two differ all go through this module:
+
+- :func:`tracing`: whether the code now runs inside a graph being traced;
+- :class:`DeviceCounter`: an int that changes every step (the random streams' clock). In a graph
+  a Python int would be baked in as a constant and force a recompilation per step, so the truth
+  is a 0-dim device tensor; eager code reads a host mirror instead, at no cost;
+- :func:`opaque_when_compiled`: a function that a graph calls as an opaque custom op while eager
+  code calls it directly (the duplicate-mean scatter: inductor's CPU scatter-add is several
+  times slower than ATen's ``index_add_``, while everything around it fuses well);
+- :func:`host_read_is_free`: eager on CPU, reading a tensor's value on the host is no device
+  sync and no graph break, so a step may skip work it can see is empty;
+- :func:`compile_step`: compiles a step method the same way every time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+
+def tracing() -> bool:
+    """True while ``torch.compile`` traces the calling code."""
+    return torch.compiler.is_compiling()
+
+
+def host_read_is_free(device: torch.device) -> bool:
+    """Whether a branch on a tensor's value costs nothing here: eager code on the CPU."""
+    return device.type == "cpu" and not tracing()
+
+
+class DeviceCounter:
+    """A step counter that a compiled graph reads and advances, with a host mirror for eager code.
+
+    :meth:`value` is the host int in eager code and the device tensor inside a graph. A graph
+    cannot update the mirror (that would be host state in a graph), so it drops it; the next eager
+    read restores it with one transfer.
+    """
+
+    def __init__(self, value: int, device: torch.device | str):
+        self._tensor = torch.tensor(int(value), dtype=torch.int64, device=device)
+        self._host: int | None = int(value)
+
+    @property
+    def host(self) -> int:
+        if self._host is None:
+            self._host = int(self._tensor.item())
+        return self._host
+
+    def set(self, value: int) -> None:
+        self._host = int(value)
+        self._tensor = torch.tensor(self._host, dtype=torch.int64, device=self._tensor.device)
+
+    def value(self) -> int | torch.Tensor:
+        """The host int (eager) or the 0-dim int64 tensor (in a graph)."""
+        return self._tensor if tracing() else self.host
+
+    def advance(self, steps: int = 1) -> None:
+        self._tensor.add_(steps)
+        if tracing():
+            self._host = None
+        elif self._host is not None:
+            self._host += steps
+
+
+def opaque_when_compiled(
+    name: str, fn: Callable, *, mutates_args: tuple[str, ...], fake: Callable
+) -> Callable:
+    """``fn`` for eager callers; inside a graph, ``fn`` registered as the custom op ``name``.
+
+    ``fake`` computes the outputs' shapes for the tracer. The op is registered once, when the
+    defining module is imported; the namespace (``dcm_torchrl::``) keeps it apart from any other
+    library's ops, so the registration is safe as an import-time effect.
+    """
+    op = torch.library.custom_op(name, fn, mutates_args=mutates_args)
+    op.register_fake(fake)
+
+    def call(*args):
+        return op(*args) if tracing() else fn(*args)
+
+    call.__doc__ = fn.__doc__
+    call.__wrapped__ = fn
+    return call
+
+
+def compile_step(step: Callable, code_owner: Callable) -> Callable:
+    """``torch.compile(step, fullgraph=True, dynamic=False)``, with a fresh recompile budget.
+
+    Every Trainer shares the code object of its step (``code_owner``, the function behind the
+    bound method), and Dynamo allows one code object only 8 compiled versions; resetting this
+    code object's cache (``torch._dynamo.reset_code``, a private API without a public
+    equivalent in torch 2.13) gives each new Trainer its own budget, so that a sweep of many
+    compiled configurations in one process does not hit the limit. It touches nothing but that
+    one code object: an older Trainer still in use compiles its version again, once.
+    """
+    torch._dynamo.reset_code(code_owner.__code__)
+    return torch.compile(step, fullgraph=True, dynamic=False)

@@ -1,0 +1,73 @@
+"""Compose ``conf/`` exactly as ``python train.py <overrides>`` does, for scripts and tests.
+
+    from dcm_torchrl.compose import compose_config
+
+    composed = compose_config(["env=box_pushing", "algo=iql", "seed=3"])
+    composed.config    # the validated TrainConfig (dataclasses, every __post_init__ run)
+    composed.run_dir   # runs/box_pushing/robots_2/iql/seed_3: train.py's hydra.run.dir
+    composed.variant   # Hydra's override_dirname ("" here: env, algo, seed are excluded)
+
+The run directory, the env label and the variant are read from Hydra's own config
+(``hydra.run.dir``, ``hydra.runtime.choices``, ``hydra.job.override_dirname`` of
+``conf/config.yaml``), so they follow that file: the layout is written down once, there.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from hydra import compose, initialize_config_dir
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
+
+from dcm_torchrl.config import register_configs
+
+#: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@dataclass(frozen=True)
+class ComposedConfig:
+    """One composition of ``conf/``, with what Hydra would tell the job about itself."""
+
+    cfg: DictConfig  # what @hydra.main hands the task function (no ``hydra`` node)
+    config: Any  # ``cfg`` validated into the dataclasses; None when composed with validate=False
+    run_dir: Path  # ``hydra.run.dir`` resolved, relative to the working directory as in train.py
+    env_label: str | None  # the env config chosen (``hydra.runtime.choices.env``), e.g. box_pushing
+    variant: str  # ``hydra.job.override_dirname``: the overrides that set this run apart
+
+
+def compose_config(
+    overrides: Sequence[str] = (), *, config_name: str = "config", validate: bool = True
+) -> ComposedConfig:
+    """Composes ``conf/<config_name>.yaml`` with ``overrides`` as ``python train.py`` would.
+
+    Registers the schemas first (idempotent). With ``validate`` (the default) the config is
+    converted into the dataclasses, whose ``__post_init__`` raises ``ValueError`` for a bad
+    value, as ``train.run`` does before training. ``config_name="analyze"`` composes the root
+    config of ``scripts/analyze.py``.
+    Hydra overrides (``hydra.run.dir=...``, ``hydra.job.config.override_dirname...``) apply.
+    """
+    register_configs()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        full = compose(config_name, overrides=list(overrides), return_hydra_config=True)
+    # `${hydra:...}` in hydra.run.dir resolves against the HydraConfig singleton: set it to this
+    # composition for the lookup, as Hydra's run_job does, then put back whatever was there.
+    previous = HydraConfig.instance().cfg
+    try:
+        HydraConfig.instance().set_config(full)
+        hydra_cfg = HydraConfig.get()
+        run_dir = Path(str(hydra_cfg.run.dir))
+        env_label = hydra_cfg.runtime.choices.get("env")
+        variant = str(hydra_cfg.job.override_dirname)
+    finally:
+        HydraConfig.instance().cfg = previous
+    cfg = copy.deepcopy(full)
+    with read_write(cfg), open_dict(cfg):
+        del cfg["hydra"]
+    config = OmegaConf.to_object(cfg) if validate else None
+    return ComposedConfig(cfg, config, run_dir, env_label, variant)

@@ -1,0 +1,158 @@
+"""A run directory: where a training run's files go, and what its ``summary.json`` says.
+
+A run directory holds the TensorBoard events, ``summary.json`` (the learning curves and final
+numbers), ``qtable.pt`` (the final tables) and the resolved ``config.yaml``, each written
+atomically (:mod:`dcm_torchrl.io`). Independent runs trained in one process (``runs=R``) each get
+the directory a single run with their seed would get (``log_runs=separate``), or share one with
+mean and spread over runs (``log_runs=aggregate``). The trainer produces the numbers; this module
+decides where they go and how they are summarised, so that ``results.py`` and ``compare.py`` read
+one format.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from dcm_torchrl.config import TrainConfig
+from dcm_torchrl.io import save_torch, write_json, write_text
+from dcm_torchrl.stats import final_value
+
+#: Files a run writes; :func:`prepare_run_dir` removes them before a run with ``exists=overwrite``.
+RUN_FILES = ("summary.json", "qtable.pt", "config.yaml")
+
+
+def prepare_run_dir(run_dir: Path, exists: str) -> None:
+    """Refuses (``exists=error``) or clears (``overwrite``) the artefacts of an earlier run."""
+    old = [run_dir / f for f in RUN_FILES if (run_dir / f).exists()]
+    old += sorted(run_dir.glob("events.out.tfevents.*"))
+    if not old:
+        return
+    if exists == "error":
+        raise FileExistsError(
+            f"run directory {run_dir} already holds a run ({old[0].name}); "
+            "pass exists=overwrite or choose another seed/config"
+        )
+    for f in old:
+        f.unlink()
+
+
+def run_dirs(run_dir: Path, cfg: TrainConfig) -> list[Path]:
+    """Where each run of ``cfg`` logs under ``log_runs=separate``.
+
+    In the standard layout (``run_dir`` ends in ``seed_<seed>``) the runs are its siblings
+    ``seed_<seed + r>``, exactly where a single run with that seed would go; otherwise they are
+    subdirectories ``run_dir/seed_<k>``. One run logs into ``run_dir`` itself.
+    """
+    if cfg.runs == 1:
+        return [run_dir]
+    if run_dir.name == f"seed_{cfg.seed}":
+        return [run_dir.parent / f"seed_{s}" for s in cfg.run_seeds]
+    return [run_dir / f"seed_{s}" for s in cfg.run_seeds]
+
+
+def write_config(run_dir: Path, config: dict) -> None:
+    write_text(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config)))
+
+
+def write_results(run_dir: Path, table_state: dict, summary: dict) -> None:
+    """The run's final files: its tables, then its summary (the summary marks a run as done)."""
+    save_torch(run_dir / "qtable.pt", table_state)
+    write_json(run_dir / "summary.json", summary)
+
+
+def run_summary(
+    *,
+    env_label: str,
+    algo: str,
+    variant: str,
+    robots: int,
+    seed: int,
+    num_envs: int,
+    runs_in_process: int,
+    steps: int,
+    total_steps: int,
+    interrupted: bool,
+    diverged_at: int | None,
+    wall_time_s: float,
+    success_name: str,
+    history: dict[str, list[float]],
+    eval_history: dict[str, list[float]],
+    config: dict,
+) -> dict:
+    """The ``summary.json`` of one run: identity, progress, final numbers, curves, config."""
+    success_key = f"{success_name}_per_1000_steps"
+    return {
+        "env": env_label,
+        "algo": algo,
+        "variant": variant,
+        "label": f"{algo}[{variant}]" if variant else algo,
+        "robots": robots,
+        "seed": seed,
+        "num_envs": num_envs,
+        "runs_in_process": runs_in_process,
+        "steps": steps,
+        "total_steps": total_steps,
+        "completed": steps >= total_steps,
+        "interrupted": interrupted,
+        "diverged_at": diverged_at,
+        "wall_time_s": wall_time_s,
+        "success_metric": success_key,
+        "final": {
+            success_key: final_value(history.get(success_key, [])),
+            **{f"eval/{k}": v[-1] for k, v in eval_history.items() if k != "step"},
+        },
+        "history": history,
+        "eval_history": eval_history,
+        "config": config,
+    }
+
+
+def aggregate_summary(summaries: list[dict], seed: int, run_seeds: list[int], config: dict) -> dict:
+    """One summary for all runs: curves are means over runs, ``<key>_std`` their spread."""
+    summary = dict(summaries[0])
+    summary["seed"] = seed
+    summary["run_seeds"] = run_seeds
+    summary["config"] = config
+    summary["history"] = _combine([s["history"] for s in summaries])
+    summary["eval_history"] = _combine([s["eval_history"] for s in summaries])
+    finals = [s["final"] for s in summaries]
+    shared = [k for k in finals[0] if all(k in f for f in finals)]
+    summary["final"] = {k: mean_std([f[k] for f in finals])[0] for k in shared}
+    summary["final_per_run"] = finals
+    return summary
+
+
+def _combine(histories: list[dict[str, list[float]]]) -> dict[str, list[float]]:
+    out = {"step": histories[0].get("step", [])}
+    # Keys logged at every window of every run (``episode_return`` is absent from a window in
+    # which no episode ended, so its points would not line up).
+    keys = [
+        k
+        for k in histories[0]
+        if k != "step" and all(len(h.get(k, ())) == len(out["step"]) for h in histories)
+    ]
+    for key in keys:
+        points = list(zip(*(h[key] for h in histories), strict=True))
+        stats = [mean_std(p) for p in points]
+        out[key] = [m for m, _ in stats]
+        out[f"{key}_std"] = [s for _, s in stats]
+    return out
+
+
+def mean_std(values) -> tuple[float, float]:
+    """Mean and sample standard deviation of the values that are not NaN (NaN if none)."""
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        return float("nan"), float("nan")
+    mean = sum(values) / len(values)
+    var = sum((v - mean) ** 2 for v in values) / max(len(values) - 1, 1)
+    return mean, math.sqrt(var)
+
+
+def mean_std_by_key(windows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
+    """:func:`mean_std` over runs of every key the runs share."""
+    keys = [k for k in windows[0] if all(k in w for w in windows)]
+    return {k: mean_std([w[k] for w in windows]) for k in keys}
