@@ -39,7 +39,8 @@ from dcm_torchrl.objectives import (
     make_correlation,
     vdn_entry_rate,
 )
-from dcm_torchrl.objectives.correlation import identity, neighbors, self_weighted, uniform
+from dcm_torchrl.objectives.correlation import MATRICES, identity, neighbors
+from dcm_torchrl.objectives.linearised import update_matrix, vdn_update
 from dcm_torchrl.transition import Transition
 
 
@@ -157,14 +158,10 @@ def _rate_pieces(cfg: TabularQConfig) -> list[tuple[str, str, float]]:
 
 
 def _q_pieces(cfg: TabularQConfig, n: int, f: torch.Tensor, gamma: float) -> list:
-    from dcm_torchrl.analysis import update_matrix
-
     return [(p, name, rate, update_matrix(f, rate, gamma)) for p, name, rate in _rate_pieces(cfg)]
 
 
 def _vdn_pieces(cfg: VDNConfig, n: int, f: None, gamma: float) -> list:
-    from dcm_torchrl.analysis import vdn_update
-
     return [
         (p, name, rate, vdn_update(n, rate, gamma, cfg.step)) for p, name, rate in _rate_pieces(cfg)
     ]
@@ -176,12 +173,7 @@ def _dcm_correlation(cfg: DCMConfig, n: int, position: torch.Tensor | None = Non
         if position is None:
             raise ValueError("correlation=neighbors is dynamic: pass the robots' positions [n, 2]")
         return neighbors(torch.as_tensor(position), cfg.radius, dtype=F64)
-    static = {
-        "uniform": lambda: uniform(n, F64),
-        "identity": lambda: identity(n, F64),
-        "self": lambda: self_weighted(n, cfg.self_weight, F64),
-    }
-    return static[cfg.correlation]()
+    return MATRICES[cfg.correlation](n, cfg.self_weight, F64)
 
 
 def _beta_suffix(cfg: TabularQConfig) -> str:

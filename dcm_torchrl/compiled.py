@@ -1,13 +1,14 @@
 """Everything ``compile=true`` needs from the rest of the package, in one place.
 
 ``Trainer.joint_step`` is traced by ``torch.compile(fullgraph=True, dynamic=False)`` into one graph
-that must never recompile. Eager code is free to keep host-side shortcuts; a graph is not. The
-four places where the two differ all go through this module:
+that must never recompile. Eager code is free to keep host-side shortcuts; a graph is not. Every
+place where the two differ goes through this module:
 
 - :func:`tracing`: whether the code now runs inside a graph being traced;
-- :class:`DeviceCounter`: an int that changes every step (the random streams' clock). In a graph
-  a Python int would be baked in as a constant and force a recompilation per step, so the truth
-  is a 0-dim device tensor; eager code reads a host mirror instead, at no cost;
+- :class:`DeviceCounter`, :class:`DeviceValue`: numbers that change during training (the random
+  streams' clock every step, the exploration value along its schedule). In a graph a Python
+  number would be baked in as a constant and force a recompilation each time it changes, so the
+  truth is a 0-dim device tensor; eager code reads a host mirror instead, at no cost;
 - :func:`opaque_when_compiled`: a function that a graph calls as an opaque custom op while eager
   code calls it directly (the duplicate-mean scatter: inductor's CPU scatter-add is several
   times slower than ATen's ``index_add_``, while everything around it fuses well);
@@ -65,6 +66,25 @@ class DeviceCounter:
             self._host = None
         elif self._host is not None:
             self._host += steps
+
+
+class DeviceValue:
+    """A float that a compiled graph reads as a 0-dim float64 device tensor, set from the host.
+
+    float64, so that it rounds to a float32 operand exactly as a Python float does (and to a
+    float64 one not at all). Setting the value it already has writes nothing.
+    """
+
+    def __init__(self, value: float, device: torch.device | str):
+        self.tensor = torch.zeros((), dtype=torch.float64, device=device)
+        self.host: float | None = None
+        self.set(value)
+
+    def set(self, value: float) -> None:
+        value = float(value)
+        if value != self.host:
+            self.host = value
+            self.tensor.fill_(value)
 
 
 def opaque_when_compiled(

@@ -21,13 +21,31 @@ from pathlib import Path
 from typing import Any
 
 from hydra import compose, initialize_config_dir
+from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from dcm_torchrl.config import register_configs
+from dcm_torchrl.algorithms import ALGORITHMS
+from dcm_torchrl.config import ENV_CONFIGS, AnalyzeConfig, TrainConfig
 
 #: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+def register_configs() -> None:
+    """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
+
+    ``conf/*.yaml`` start from them (``defaults: [<name>_schema, _self_]``): the run
+    (``train_schema``), the theory tool (``analyze_schema``), each env's config and each entry
+    of the algorithm registry.
+    """
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    cs.store(name="analyze_schema", node=AnalyzeConfig)
+    for name, node in ENV_CONFIGS.items():
+        cs.store(group="env", name=f"{name}_schema", node=node)
+    for name, algorithm in ALGORITHMS.items():
+        cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)
 
 
 @dataclass(frozen=True)

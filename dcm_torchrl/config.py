@@ -1,9 +1,11 @@
-"""Typed configuration: one dataclass per environment and algorithm, registered with Hydra.
+"""Typed configuration: the algorithms', the run's and the theory tool's dataclasses.
 
-Each YAML file in ``conf/env`` and ``conf/algo`` starts from the schema registered here
-(``defaults: [<name>_schema, _self_]``), so a misspelt key or a wrongly typed value fails when
-Hydra composes the config, and ``__post_init__`` rejects out-of-range values, naming the field
-and what is allowed, before any training starts.
+Each YAML file in ``conf/`` starts from one of these schemas (``defaults: [<name>_schema,
+_self_]``; :func:`dcm_torchrl.compose.register_configs` stores them, the env configs that sit
+next to their environments and the algorithm registry's), so a misspelt key or a wrongly typed
+value fails when Hydra composes the config, and ``__post_init__`` rejects out-of-range values,
+naming the field and what is allowed, before any training starts. The dataclasses are the one
+place that says what is allowed: the losses, updates and analysis take their values as given.
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
 from dcm_torchrl.checks import check as _check
@@ -33,7 +34,6 @@ __all__ = [
     "TabularQConfig",
     "TrainConfig",
     "VDNConfig",
-    "register_configs",
 ]
 
 
@@ -220,21 +220,3 @@ class AnalyzeConfig:
 
 #: Registry: env config name -> schema (each environment class names its own config).
 ENV_CONFIGS: dict[str, type] = {name: env.Config for name, env in ENVS.items()}
-
-
-def register_configs() -> None:
-    """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
-
-    The algorithm schemas come from the one algorithm registry,
-    :data:`dcm_torchrl.algorithms.ALGORITHMS` (imported here, not at the top: the registry
-    builds on these dataclasses).
-    """
-    from dcm_torchrl.algorithms import ALGORITHMS
-
-    cs = ConfigStore.instance()
-    cs.store(name="train_schema", node=TrainConfig)
-    cs.store(name="analyze_schema", node=AnalyzeConfig)
-    for name, node in ENV_CONFIGS.items():
-        cs.store(group="env", name=f"{name}_schema", node=node)
-    for name, algorithm in ALGORITHMS.items():
-        cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 
 from dcm_torchrl.envs import MultiRobotGridEnv
+from dcm_torchrl.metrics import per_1000_steps, success_metric
 from dcm_torchrl.modules import greedy_random_ties
 from dcm_torchrl.rng import CounterRNG, env_keys
 
@@ -53,9 +54,9 @@ class GreedyEvaluator:
         results = []
         for successes, truncations, length_sum in per_run:
             out = {
-                f"{env.success_name}_per_1000_steps": 1000.0
-                * successes
-                / (steps * env.envs_per_run),
+                success_metric(env.success_name): per_1000_steps(
+                    successes, steps, env.envs_per_run
+                ),
                 "episodes_finished": successes,
                 "episodes_truncated": truncations,
             }

@@ -11,6 +11,16 @@ import torch
 from dcm_torchrl.transition import Transition
 
 
+def success_metric(success_name: str) -> str:
+    """The key of a task's success rate, e.g. ``captures_per_1000_steps`` (paper Fig. 4 / 7)."""
+    return f"{success_name}_per_1000_steps"
+
+
+def per_1000_steps(successes: float, steps: int, envs: int) -> float:
+    """Successes per 1000 steps of one environment: ``1000 * successes / (steps * envs)``."""
+    return 1000.0 * successes / (steps * envs)
+
+
 class TrainingMetrics:
     """Episode statistics and dQ of the updates over a window of joint steps, per run.
 
@@ -96,7 +106,7 @@ class TrainingMetrics:
             successes, episodes, return_sum, length_sum = episode[r]
             dq_sum, dq_abs_sum, entries = dq[r]  # [G][n] each
             out = {
-                f"{self.success_name}_per_1000_steps": 1000.0 * successes / (steps * envs_per_run),
+                success_metric(self.success_name): per_1000_steps(successes, steps, envs_per_run),
                 "episodes": episodes,
             }
             if episodes > 0:

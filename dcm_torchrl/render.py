@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from dcm_torchrl.io import atomic_write
+from dcm_torchrl.figures import new_figure, save_figure
 
 
 def draw_frame(ax, env, env_index: int = 0, title: str = "") -> None:
@@ -51,17 +51,9 @@ def draw_frame(ax, env, env_index: int = 0, title: str = "") -> None:
 
 def save_frame(env, path: str | Path, env_index: int = 0, title: str = "") -> Path:
     """Writes one picture of ``env`` (after ``reset()``) as a PNG, atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(0.45 * env.width + 1, 0.45 * env.height + 1))
+    fig, ax = new_figure(figsize=(0.45 * env.width + 1, 0.45 * env.height + 1))
     draw_frame(ax, env, env_index, title)
-    fig.tight_layout()
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 __all__ = ["draw_frame", "save_frame"]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from dcm_torchrl.figures import colormap, new_figure, save_figure
 from dcm_torchrl.stats import (
     FINAL_FRACTION,
     bootstrap_mean_band,
@@ -126,22 +127,15 @@ def format_table(rows: list[dict]) -> str:
 
 def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:
     """Learning curves, one panel per (env, robots), mean over seeds with a 95 % bootstrap band."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from dcm_torchrl.io import atomic_write
-
     panels = defaultdict(list)
     for g in groups:
         panels[(g.env, g.robots)].append(g)
     keys = sorted(panels)
-    fig, axes = plt.subplots(
+    fig, axes = new_figure(
         1, len(keys), figsize=(max(7, 5 * len(keys)), 3.8), squeeze=False, sharey=False
     )
     labels = sorted({g.label for g in groups})
-    colors = {label: plt.cm.tab10(i % 10) for i, label in enumerate(labels)}
+    colors = {label: colormap()(i % 10) for i, label in enumerate(labels)}
     for ax, key in zip(axes[0], keys, strict=True):
         for g in panels[key]:
             mean, low, high = bootstrap_mean_band(torch.tensor(g.curves))
@@ -156,7 +150,5 @@ def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:
         ax.legend(fontsize=7)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
+    save_figure(fig, path)
     return path

@@ -11,14 +11,14 @@ one format.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.io import save_torch, write_json, write_text
-from dcm_torchrl.stats import final_value
+from dcm_torchrl.metrics import success_metric
+from dcm_torchrl.stats import final_value, mean_std
 
 #: Files a run writes; :func:`prepare_run_dir` removes them before a run with ``exists=overwrite``.
 RUN_FILES = ("summary.json", "qtable.pt", "config.yaml")
@@ -83,7 +83,7 @@ def run_summary(
     config: dict,
 ) -> dict:
     """The ``summary.json`` of one run: identity, progress, final numbers, curves, config."""
-    success_key = f"{success_name}_per_1000_steps"
+    success_key = success_metric(success_name)
     return {
         "env": env_label,
         "algo": algo,
@@ -140,19 +140,3 @@ def _combine(histories: list[dict[str, list[float]]]) -> dict[str, list[float]]:
         out[key] = [m for m, _ in stats]
         out[f"{key}_std"] = [s for _, s in stats]
     return out
-
-
-def mean_std(values) -> tuple[float, float]:
-    """Mean and sample standard deviation of the values that are not NaN (NaN if none)."""
-    values = [v for v in values if not math.isnan(v)]
-    if not values:
-        return float("nan"), float("nan")
-    mean = sum(values) / len(values)
-    var = sum((v - mean) ** 2 for v in values) / max(len(values) - 1, 1)
-    return mean, math.sqrt(var)
-
-
-def mean_std_by_key(windows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
-    """:func:`mean_std` over runs of every key the runs share."""
-    keys = [k for k in windows[0] if all(k in w for w in windows)]
-    return {k: mean_std([w[k] for w in windows]) for k in keys}

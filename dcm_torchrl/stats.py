@@ -12,8 +12,8 @@ import math
 
 import torch
 
-#: What "final" means for a learning curve everywhere (summaries, comparisons, the reproduction):
-#: the mean of its last 10 % of points.
+#: What "final" means for a learning curve (summaries, compare.py): the mean of its last 10 % of
+#: points. The tail is always taken by :func:`curve_tail` (the reproduction's report uses 20 %).
 FINAL_FRACTION = 0.1
 
 
@@ -84,3 +84,19 @@ def bootstrap_mean_band(
     q = torch.tensor([(1 - confidence) / 2, 1 - (1 - confidence) / 2], dtype=torch.float64)
     low, high = torch.quantile(means, q, dim=0)
     return curves.mean(0), low, high
+
+
+def mean_std(values) -> tuple[float, float]:
+    """Mean and sample standard deviation of the values that are not NaN (NaN if none)."""
+    values = [v for v in values if not math.isnan(v)]
+    if not values:
+        return float("nan"), float("nan")
+    mean = sum(values) / len(values)
+    var = sum((v - mean) ** 2 for v in values) / max(len(values) - 1, 1)
+    return mean, math.sqrt(var)
+
+
+def mean_std_by_key(windows: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
+    """:func:`mean_std` over runs of every key the runs share."""
+    keys = [k for k in windows[0] if all(k in w for w in windows)]
+    return {k: mean_std([w[k] for w in windows]) for k in keys}

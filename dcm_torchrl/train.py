@@ -8,8 +8,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
-from dcm_torchrl.compose import CONFIG_DIR  # the repository's conf/ (re-exported here)
-from dcm_torchrl.config import register_configs
+from dcm_torchrl.compose import CONFIG_DIR, register_configs  # CONFIG_DIR: re-exported here
 
 __all__ = ["CONFIG_DIR", "main", "run"]
 

@@ -35,16 +35,16 @@ from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
 from dcm_torchrl.evaluation import GreedyEvaluator
 from dcm_torchrl.logging import ScalarWriter
-from dcm_torchrl.metrics import TrainingMetrics
+from dcm_torchrl.metrics import TrainingMetrics, success_metric
 from dcm_torchrl.rundir import (
     aggregate_summary,
-    mean_std_by_key,
     prepare_run_dir,
     run_dirs,
     run_summary,
     write_config,
     write_results,
 )
+from dcm_torchrl.stats import mean_std_by_key
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
 POLICY_SEED_OFFSET = 1_000_003
@@ -313,7 +313,7 @@ class Trainer:
         )
         if progress is not None:
             progress.n = step
-            success_key = f"{self.env.success_name}_per_1000_steps"
+            success_key = success_metric(self.env.success_name)
             mean = sum(w[success_key] for w in windows) / len(windows)
             progress.set_postfix({success_key: f"{mean:.1f}"}, refresh=True)
 

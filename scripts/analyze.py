@@ -34,10 +34,7 @@ def run(cfg: DictConfig) -> Path:
     """Validates the composed config, analyses, prints the report; returns the output directory."""
     config = OmegaConf.to_object(cfg)  # dataclasses: __post_init__ validates every value
     algo, n = config.algo, config.robots
-    if algo.name == "reference":
-        raise ValueError(
-            "algo=reference is the env's hand-coded policy: it has no update to analyse"
-        )
+    analysis.theory_of(algo)  # refuses an algorithm with no update to analyse (algo=reference)
     options = {
         "samples": config.samples,
         "grid_size": config.grid_size,
@@ -49,8 +46,7 @@ def run(cfg: DictConfig) -> Path:
         if config.matrix is not None:
             raise ValueError("matrix= analyses one learner; it cannot be combined with sweep=true")
         out = Path(config.out or f"runs/analysis/robots_{n}/sweep_{tag}")
-        extra = {k: getattr(algo, k) for k in ("self_weight", "radius", "beta")}
-        extra = {k: v for k, v in extra.items() if v is not None}
+        extra = {k: getattr(algo, k, None) for k in ("self_weight", "radius", "beta")}
         result = analysis.sweep(algo.alpha, algo.gamma, n, **extra, **options)
         text = analysis.format_sweep(result)
         write_text(out / "sweep.md", text + "\n")

@@ -34,9 +34,12 @@ from pathlib import Path
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+# So that `python scripts/reproduce_paper.py` also runs from a checkout that was not installed
+# (`pip install -e .` makes this a no-op); the worker processes re-import this file.
 sys.path.insert(0, str(ROOT))
 
-from dcm_torchrl.io import atomic_write, write_text  # noqa: E402
+from dcm_torchrl.figures import new_figure, save_figure  # noqa: E402
+from dcm_torchrl.io import write_text  # noqa: E402
 from dcm_torchrl.results import RunGroup, find_summaries, group_runs  # noqa: E402
 from dcm_torchrl.stats import bootstrap_mean_band, curve_tail  # noqa: E402
 
@@ -121,8 +124,6 @@ def make_plan(quick: bool, seeds: int | None, extra: list[str], steps: int | Non
 def run_job(job: Job, runs_dir: str) -> str:
     """Composes the config as ``python train.py <overrides>`` does and trains; returns the run
     directory: train.py's own layout (below its ``runs/``) under ``<runs_dir>/<experiment>``."""
-    import torch
-
     from dcm_torchrl.compose import compose_config
     from dcm_torchrl.trainer import Trainer
 
@@ -135,19 +136,6 @@ def run_job(job: Job, runs_dir: str) -> str:
 
 
 # ---------------------------------------------------------------------------- figures
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> None:
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-
-
 def _band(ax, steps, curves, label, color, linestyle="-"):
     mean, low, high = bootstrap_mean_band(torch.tensor(curves, dtype=torch.float64))
     ax.plot(
@@ -188,8 +176,7 @@ def _groups(runs_dir: Path, experiment: str, metric: str | None = None) -> dict[
 
 def figure_dq(runs_dir: Path, out: Path) -> dict:
     """Fig. 2 and 3: signed and absolute mean dQ per phase, paper settings, two robots."""
-    plt = _plt()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
+    fig, axes = new_figure(2, 2, figsize=(11, 7), sharex=True)
     facts = {}
     for col, phase in enumerate(("search", "push")):
         for row, kind in enumerate(("dq_mean", "dq_abs_mean")):
@@ -205,15 +192,13 @@ def figure_dq(runs_dir: Path, out: Path) -> dict:
             _finish(ax, f"{phase} phase: mean {'|dQ|' if 'abs' in kind else 'dQ'}")
     fig.suptitle("Fig. 2 / 3: mean dQ of two robots, box task, alpha = gamma = 0.9, T = 1")
     fig.tight_layout()
-    _save(fig, out / "fig2_fig3_dq.png")
-    plt.close(fig)
+    save_figure(fig, out / "fig2_fig3_dq.png", tight=False)
     return facts
 
 
 def figure_tasks(runs_dir: Path, out: Path) -> dict:
     """Fig. 4: tasks per 1000 steps, paper settings vs tuned defaults, with the BFS line."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    fig, axes = new_figure(1, 2, figsize=(11, 3.8), sharey=True)
     facts = {}
     for ax, experiment, title in zip(
         axes,
@@ -226,15 +211,13 @@ def figure_tasks(runs_dir: Path, out: Path) -> dict:
             facts[(experiment, label)] = sum(g.finals) / len(g.finals)
         _finish(ax, f"Fig. 4: box task, {title}", "tasks per 1000 steps")
     fig.tight_layout()
-    _save(fig, out / "fig4_tasks.png")
-    plt.close(fig)
+    save_figure(fig, out / "fig4_tasks.png", tight=False)
     return facts
 
 
 def figure_captures(runs_dir: Path, out: Path, robots) -> dict:
     """Fig. 7: captures per 1000 steps for 2, 4, 8 robots, one environment per run."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, len(robots), figsize=(5 * len(robots), 3.8))
+    fig, axes = new_figure(1, len(robots), figsize=(5 * len(robots), 3.8))
     groups = _groups(runs_dir, "fig7")
     facts = {}
     for ax, n in zip(axes, robots, strict=True):
@@ -258,8 +241,7 @@ def figure_captures(runs_dir: Path, out: Path, robots) -> dict:
             }
         _finish(ax, f"Fig. 7: {n} robots, one environment", "captures per 1000 steps")
     fig.tight_layout()
-    _save(fig, out / "fig7_captures.png")
-    plt.close(fig)
+    save_figure(fig, out / "fig7_captures.png", tight=False)
     return facts
 
 

@@ -64,7 +64,7 @@ def registered(group: str) -> list[str]:
     """The names whose schema the package registers in ``group`` (``env``, ``algo``)."""
     from hydra.core.config_store import ConfigStore
 
-    from dcm_torchrl.config import register_configs
+    from dcm_torchrl.compose import register_configs
 
     register_configs()
     suffix = "_schema.yaml"

@@ -378,3 +378,24 @@ def test_script_sweep_and_bad_matrix(tmp_path, capsys):
     with pytest.raises(ValueError, match="algo=reference"):
         script.run(_compose("algo=reference", f"out={tmp_path}"))
     assert not math.isnan(result["reports"][0]["cases"][0]["radius"])
+
+
+@pytest.mark.parametrize("algo", ["iql", "vdn"])
+def test_script_sweep_from_any_algorithm(tmp_path, algo):
+    """The sweep takes alpha and gamma from the chosen algorithm, and the options it lacks
+    (self_weight, radius, beta) from the config dataclasses' defaults."""
+    out = _script().run(
+        _compose(
+            f"algo={algo}",
+            "algo.alpha=0.5",
+            "robots=2",
+            "sweep=true",
+            "samples=20",
+            "empirical_steps=10",
+            f"out={tmp_path}",
+        )
+    )
+    result = json.loads((out / "sweep.json").read_text())
+    assert result["alpha"] == 0.5
+    assert "hysteretic[beta=0.1]" in [r["algo"] for r in result["reports"]]
+    assert "dcm[self w=0.5]" in [r["algo"] for r in result["reports"]]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from dcm_torchrl.modules import QTable
 from dcm_torchrl.objectives import (
@@ -185,6 +186,65 @@ def test_three_robots_match_a_plain_python_loop_over_a_random_trajectory(correla
     assert torch.allclose(table.table.data, torch.tensor(reference), atol=1e-4)
 
 
+def test_loss_module_forward_and_gradient_step_agree_with_tabular_step():
+    """SGD on the loss with learning rate ``n alpha`` is the tabular step (here n = 3).
+
+    The loss averages ``0.5 delta^2`` over the ``n`` updated samples, so ``dloss/dQ_i =
+    -delta_i / n``: a step of ``n alpha`` times the gradient moves ``Q_i`` by ``alpha delta_i``.
+    """
+    q = torch.tensor(
+        [
+            [[1.0, 2.0], [3.0, 0.0], [0.0, 0.0]],
+            [[0.0, 4.0], [5.0, 1.0], [0.0, 0.0]],
+            [[2.0, -1.0], [0.0, 6.0], [1.0, 1.0]],
+        ]
+    )
+    n, alpha = 3, 0.5
+    table, loss, _ = make(q.tolist(), gamma=0.9, alpha=alpha)
+    exact, _, update = make(q.tolist(), gamma=0.9, alpha=alpha)
+    obs, act, nxt = [[0, 1, 2]], [[1, 0, 1]], [[1, 0, 1]]
+    reward = [[-1.0, 2.0, 0.5]]
+    td = TensorDict(
+        {
+            ("agents", "observation"): torch.tensor(obs),
+            ("agents", "action"): torch.tensor(act),
+            ("agents", "waiting"): torch.zeros(1, n, dtype=torch.bool),
+            ("next", "agents", "observation"): torch.tensor(nxt),
+            ("next", "agents", "reward"): torch.tensor(reward).unsqueeze(-1),
+            ("next", "terminated"): torch.zeros(1, 1, dtype=torch.bool),
+        },
+        batch_size=[1],
+    )
+    out = loss(td)
+    # V = (3, 4, 6), mix = 13/3, gamma * mix = 3.9; Q taken = (2, 5, 1)
+    delta = torch.tensor([-1 + 3.9 - 2, 2 + 3.9 - 5, 0.5 + 3.9 - 1])
+    assert torch.allclose(out["td_error"][0], delta, atol=1e-5)
+    assert out["loss_value"].item() == pytest.approx(0.5 * delta.pow(2).mean().item(), rel=1e-5)
+    out["loss_value"].backward()
+    with torch.no_grad():
+        table.table -= n * alpha * table.table.grad
+    update.step(transition(obs, act, reward, nxt))
+    assert torch.allclose(table.table.data, exact.table.data, atol=1e-6)
+    assert (exact.table.data != q).sum() == n  # exactly the taken entries moved
+
+
+def test_correlation_matrices():
+    assert torch.allclose(uniform(4), torch.full((4, 4), 0.25))
+    f = self_weighted(3, 0.6)
+    assert torch.allclose(f, torch.tensor([[0.6, 0.2, 0.2], [0.2, 0.6, 0.2], [0.2, 0.2, 0.6]]))
+    assert self_weighted(1, 0.3).tolist() == [[1.0]]
+    assert self_weighted(3, 0.6, torch.float64).dtype == torch.float64
+    with pytest.raises(ValueError, match="sum to 1"):
+        StaticCorrelation(torch.tensor([[0.5, 0.2], [0.5, 0.5]]))
+    with pytest.raises(ValueError, match="non-negative"):
+        check_row_stochastic(torch.tensor([[1.5, -0.5], [0.5, 0.5]]))
+    with pytest.raises(ValueError, match="unknown correlation 'bogus'"):
+        make_correlation("bogus", 2)
+    # Any row-stochastic matrix is accepted.
+    m = torch.rand(5, 5)
+    StaticCorrelation(m / m.sum(-1, keepdim=True))
+
+
 def test_multiqloss_is_the_dcm_loss():
     assert MultiQLoss is DCMLoss
 
@@ -336,7 +396,7 @@ class _MatrixOnly(torch.nn.Module):
 
 
 @pytest.mark.parametrize("waiting", ["frozen", "excluded"])
-def test_a_correlation_without_mix_gives_the_same_targets(waiting):
+def test_a_correlation_without_form_gives_the_same_targets(waiting):
     matrix = self_weighted(3, 0.6)
     g = torch.Generator().manual_seed(1)
     args = (

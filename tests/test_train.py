@@ -256,3 +256,22 @@ def test_a_diverging_update_is_reported(recwarn):
         )
     ).train()
     assert stable["diverged_at"] is None
+
+
+def test_summary_final_is_the_mean_of_the_curves_last_tenth():
+    """summary["final"]: the training curve's last 10 % (stats.final_value), the last evaluation."""
+    from dcm_torchrl.stats import curve_tail, final_value
+
+    trainer = Trainer(
+        config("robots=2", "num_envs=4", "total_steps=2000", "log_interval=100", "eval_steps=50")
+    )
+    summary = trainer.train()
+    curve = summary["history"]["captures_per_1000_steps"]
+    assert len(curve) == 20 and curve_tail(curve) == curve[-2:]
+    final = summary["final"]
+    assert final["captures_per_1000_steps"] == final_value(curve) == sum(curve[-2:]) / 2
+    evals = summary["eval_history"]
+    assert (
+        evals["step"] == [2000]
+        and final["eval/captures_per_1000_steps"] == (evals["captures_per_1000_steps"][-1])
+    )

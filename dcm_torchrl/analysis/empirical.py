@@ -16,13 +16,13 @@ from types import SimpleNamespace
 
 import torch
 
+from dcm_torchrl.algorithms import build_learner
+from dcm_torchrl.analysis.from_config import linearise, theory_of
 from dcm_torchrl.analysis.linear import (
     DTYPE,
     as_correlation,
     fixed_point,
-    linearise,
     spectrum,
-    theory_of,
 )
 from dcm_torchrl.objectives.correlation import StaticCorrelation
 from dcm_torchrl.transition import Transition
@@ -35,7 +35,6 @@ def self_loop_learner(cfg, n: int, matrix=None):
     is built in double precision, so that errors can be followed over many orders of magnitude;
     ``matrix`` replaces a DCM learner's correlation.
     """
-    from dcm_torchrl.algorithms import build_learner  # the registry imports the analysis lazily
 
     env = SimpleNamespace(
         n_robots=n,

@@ -2,10 +2,10 @@
 
 Why a module of its own: this is the theory itself (docs/theory.md, sections 1-5), pure functions
 of matrices and numbers that need neither the learner code nor any output format. The empirical
-check, the reports and the plots all build on it; the algorithm registry
-(:mod:`dcm_torchrl.algorithms`) calls :func:`update_matrix` and :func:`vdn_update` to linearise
-its algorithms, and this module reaches the registry back only inside functions
-(:func:`theory_of`), so neither imports the other at load time.
+check, the reports and the plots all build on it. The linear system of each update itself
+(:func:`update_matrix`, :func:`vdn_update`) lives with the objectives
+(:mod:`dcm_torchrl.objectives.linearised`), where the algorithm registry takes it from; this
+module adds spectra, bounds, fixed points and random matrices.
 
 Scalar inputs (``alpha``, ``gamma``, ``n``, VDN's step) are validated where they are declared, in
 the config dataclasses (:mod:`dcm_torchrl.config`) and ``AnalyzeConfig``; a matrix, which may come
@@ -20,74 +20,17 @@ from typing import NamedTuple
 import torch
 
 from dcm_torchrl.objectives.correlation import check_row_stochastic
-from dcm_torchrl.objectives.vdn import vdn_entry_rate
+from dcm_torchrl.objectives.linearised import (
+    DTYPE,
+    LinearUpdate,
+    as_correlation,
+    update_matrix,
+    vdn_update,
+)
 
-DTYPE = torch.float64  # the analysis, and the empirical check, run in double precision
+__all__ = ["DTYPE", "LinearUpdate", "as_correlation", "update_matrix", "vdn_update"]  # + below
+
 TOL = 1e-9  # eigenvalues within TOL of a boundary (0, the unit circle) count as on it
-
-
-# ---------------------------------------------------------------------------- inputs
-def as_correlation(matrix, n: int | None = None) -> torch.Tensor:
-    """``matrix`` as a float64 correlation matrix ``[n, n]``; a clear error if it is not one.
-
-    Why not just ``check_row_stochastic``: the analysis takes matrices from the command line, so
-    the error must show the matrix that was given, not only what is wrong with it.
-    """
-    try:
-        f = torch.as_tensor(matrix, dtype=DTYPE)
-    except (TypeError, ValueError, RuntimeError):
-        raise ValueError(f"matrix={matrix!r} is not a square matrix of numbers") from None
-    if n is not None and tuple(f.shape) != (n, n):
-        raise ValueError(
-            f"matrix={f.tolist()} has shape {tuple(f.shape)}; {n} robots need an [{n}, {n}] matrix"
-        )
-    try:
-        check_row_stochastic(f)
-    except ValueError as err:
-        raise ValueError(f"matrix={f.tolist()} is not a correlation matrix: {err}") from None
-    return f
-
-
-# ---------------------------------------------------------------------------- the linear system
-class LinearUpdate(NamedTuple):
-    """``dQ = A Q + B R`` for the n entries of one joint transition, linearised with ``V = Q``."""
-
-    A: torch.Tensor  # [n, n] state matrix (eq. 8)
-    B: torch.Tensor  # [n, n] how the rewards enter: alpha I (DCM), s 1 1^T (VDN)
-    W: torch.Tensor  # [n, n] the bootstrap part of A: alpha gamma f (eq. 6)
-
-    @property
-    def M(self) -> torch.Tensor:
-        """The discrete iteration matrix ``I + A`` ``[n, n]``: ``Q_{k+1} = M Q_k + B R``."""
-        return torch.eye(self.A.shape[-1], dtype=self.A.dtype) + self.A
-
-
-def update_matrix(f, alpha, gamma: float) -> LinearUpdate:
-    """DCM-MultiQ (IQL is ``f = I``): ``W = D gamma f``, ``A = W - D``, ``B = D``, ``D = diag(alpha)``.
-
-    ``alpha`` is a scalar (the paper) or a per-robot rate ``[n]``: a hysteretic learner moves
-    robot i with ``alpha`` or ``beta`` depending on the sign of its TD error, so each sign pattern
-    is one linear piece with its own ``D``. ``gamma = 0`` is the non-bootstrapping case (a
-    terminal transition, or ``s' != s`` with ``V(s')`` held fixed).
-    """
-    f = as_correlation(f)
-    D = torch.diag(torch.as_tensor(alpha, dtype=DTYPE).expand(f.shape[-1]))  # [n, n]
-    W = float(gamma) * D @ f  # [n, n]
-    return LinearUpdate(A=W - D, B=D, W=W)
-
-
-def vdn_update(n: int, alpha: float, gamma: float, step: str) -> LinearUpdate:
-    """VDN: one team TD error ``sum R + gamma sum V - sum Q`` moves every entry by ``s`` times it.
-
-    ``s = vdn_entry_rate(alpha, n, step)``, the rule the learner itself uses. With ``V = Q``:
-    ``dQ_i = s (sum_j R_j + (gamma - 1) sum_j Q_j)`` for every i, so ``A = s (gamma - 1) 1 1^T``:
-    eigenvalue ``-s n (1 - gamma)`` along ``1`` and 0 on the ``n - 1`` directions orthogonal to
-    it, which the update never moves (only the sum is learnt).
-    """
-    s = vdn_entry_rate(alpha, n, step)
-    ones = torch.ones(n, n, dtype=DTYPE)  # [n, n]
-    gamma = float(gamma)
-    return LinearUpdate(A=s * (gamma - 1.0) * ones, B=s * ones, W=s * gamma * ones)
 
 
 def update_matrix_batch(f: torch.Tensor, alpha: float, gamma: float) -> torch.Tensor:
@@ -300,47 +243,3 @@ def _lexicographic_argmax(x: torch.Tensor) -> int:
         column = torch.where(keep, column, -math.inf)
         keep &= column >= column.max() - TOL
     return int(keep.nonzero()[0])
-
-
-# ---------------------------------------------------------------------------- from a config
-def theory_of(cfg):
-    """The registry's :class:`~dcm_torchrl.algorithms.Theory` of an algorithm config.
-
-    Imported here, not at the top: the registry imports this module (lazily) to linearise.
-    """
-    from dcm_torchrl.algorithms import algorithm
-
-    theory = algorithm(cfg.name).theory
-    if theory is None:
-        raise ValueError(f"algo={cfg.name} has no learning update to analyse")
-    return theory
-
-
-def correlation_of(cfg, n: int, matrix=None, position=None) -> torch.Tensor | None:
-    """The ``f [n, n]`` an algorithm config uses (None for VDN, which has no ``f``)."""
-    theory = theory_of(cfg)
-    if matrix is not None:
-        if not theory.custom_matrix:
-            raise ValueError(f"matrix= is only used by algo=dcm, got algo={cfg.name}")
-        return as_correlation(matrix, n)
-    if theory.correlation is None:
-        return None
-    return as_correlation(theory.correlation(cfg, n, position))
-
-
-def linearise(cfg, n: int, f: torch.Tensor | None, terminal: bool = False):
-    """``[(piece, rate name, rate, LinearUpdate)]`` of an algorithm config, one per linear piece.
-
-    Hysteresis (``beta``) makes the update piecewise linear: TD errors >= 0 move with alpha,
-    negative ones with beta; both pure pieces are returned (a mix of signs is a diagonal ``D``
-    between them, see docs/theory.md). ``terminal``: no bootstrapping (``gamma = 0``).
-    """
-    return theory_of(cfg).pieces(cfg, n, f, 0.0 if terminal else cfg.gamma)
-
-
-def algo_label(cfg, matrix=None) -> str:
-    """A short name for a config, e.g. ``dcm[uniform]``, ``vdn[per_robot]``."""
-    label = theory_of(cfg).label(cfg)
-    if matrix is not None:  # a user's f replaces the named one
-        label = "dcm[custom f]" + label[label.index("]") + 1 :]
-    return label

@@ -13,24 +13,8 @@ import torch
 
 from dcm_torchrl.analysis.linear import DTYPE, general_bound, vdn_critical_robots
 from dcm_torchrl.analysis.report import group_eigenvalues
-from dcm_torchrl.io import atomic_write
+from dcm_torchrl.figures import new_figure, save_figure
 from dcm_torchrl.objectives.vdn import vdn_entry_rate
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path) -> None:
-    plt = _pyplot()
-    fig.tight_layout()
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
 
 
 def _complex(pairs) -> torch.Tensor:
@@ -61,8 +45,7 @@ def _points(ax, eig: torch.Tensor, shift: float = 0.0, text_offset=(4, 4), **sty
 
 def plot_report(report: dict, path) -> None:
     """Two complex planes: eig(A) against Re = 0, eig(I + A) against the unit circle."""
-    plt = _pyplot()
-    fig, (ax_a, ax_m) = plt.subplots(1, 2, figsize=(10.5, 5.4))
+    fig, (ax_a, ax_m) = new_figure(1, 2, figsize=(10.5, 5.4))
     first = report["cases"][0]
     if report.get("bound"):  # where any row-stochastic f puts the eigenvalues
         a, g = first["rate"], report["gamma"]
@@ -95,19 +78,18 @@ def plot_report(report: dict, path) -> None:
     fig.suptitle(
         f"{report['algo']}, n={report['robots']}, alpha={report['alpha']:g}, gamma={report['gamma']:g}"
     )
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_sweep(result: dict, path, xlim=(-1.3, 1.15)) -> None:
     """Left: eig(I + A) per update as rows on the real line; right: random f in the complex plane."""
-    plt = _pyplot()
     rows = [
         (f"{rep['algo']} {c['case']}" + (f" {c['piece']}" if c["piece"] else ""), c)
         for rep in result["reports"]
         for c in rep["cases"]
         if c["case"] == "self-loop" or rep["name"] == "vdn"
     ]
-    fig, (ax_r, ax_c) = plt.subplots(
+    fig, (ax_r, ax_c) = new_figure(
         1, 2, figsize=(13, 0.32 * len(rows) + 2.5), gridspec_kw={"width_ratios": [1.3, 1]}
     )
     ax_r.axvspan(-1, 1, color="tab:green", alpha=0.08, label="|.| < 1: the update converges")
@@ -184,13 +166,12 @@ def plot_sweep(result: dict, path, xlim=(-1.3, 1.15)) -> None:
     ax_c.grid(alpha=0.3)
     ax_c.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2)
     fig.suptitle(f"n={result['robots']}, alpha={alpha:g}, gamma={gamma:g}")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_vdn_step(alpha: float, gamma: float, path, n_max: int = 32) -> None:
     """VDN: the factor of the team sum per step, ``1 - s n (1 - gamma)``, against n."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = new_figure(figsize=(7, 4))
     n = torch.arange(1, n_max + 1, dtype=DTYPE)
     for step, color in (("joint", "tab:blue"), ("per_robot", "tab:orange")):
         s = vdn_entry_rate(alpha, n, step)  # [n_max] or a number
@@ -208,16 +189,15 @@ def plot_vdn_step(alpha: float, gamma: float, path, n_max: int = 32) -> None:
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_layouts(report: dict, path) -> None:
     """A dynamic ``f`` over sampled layouts: where the modes of ``I + A`` are, how many are slow."""
-    plt = _pyplot()
     lay = report["layouts"]
     alpha, gamma = report["alpha"], report["gamma"]
     slow = 1 - alpha * (1 - gamma)
-    fig, (ax_h, ax_b) = plt.subplots(1, 2, figsize=(10, 3.8))
+    fig, (ax_h, ax_b) = new_figure(1, 2, figsize=(10, 3.8))
     ax_h.hist(lay["_eig_M"].real.flatten().numpy(), bins=60, color="tab:blue")
     ax_h.axvline(
         1 - alpha, color="k", ls="--", label=f"uniform f, n - 1 modes: 1 - alpha = {1 - alpha:.3g}"
@@ -234,4 +214,4 @@ def plot_layouts(report: dict, path) -> None:
     ax_b.set_xlabel(f"modes at the slowest rate {slow:.3g} (graph components)")
     ax_b.set_ylabel("layouts")
     fig.suptitle(f"{report['algo']}, n={report['robots']}, {lay['samples']} random layouts")
-    _save(fig, path)
+    save_figure(fig, path)

@@ -15,25 +15,23 @@ import math
 import torch
 
 from dcm_torchrl.analysis.empirical import empirical_check
+from dcm_torchrl.analysis.from_config import algo_label, correlation_of, linearise, theory_of
 from dcm_torchrl.analysis.linear import (
     DTYPE,
     TOL,
     LinearUpdate,
-    algo_label,
-    correlation_of,
     general_bound,
     layout_statistics,
-    linearise,
     random_permutations,
     random_positions,
     random_row_stochastic,
     spectrum,
     step_limit,
-    theory_of,
     uniform_closed_form,
     update_matrix_batch,
     vdn_critical_robots,
 )
+from dcm_torchrl.config import DCMConfig, HystereticConfig, IQLConfig, VDNConfig
 from dcm_torchrl.objectives.vdn import vdn_entry_rate
 
 
@@ -250,17 +248,22 @@ def json_ready(data):
 
 
 # ---------------------------------------------------------------------------- the sweep
-def sweep_configs(alpha: float, gamma: float, self_weight=0.5, radius=2.0, beta=0.1) -> list:
-    """Every learning update the package offers, at one ``(alpha, gamma)``."""
-    from dcm_torchrl.config import DCMConfig, HystereticConfig, IQLConfig, VDNConfig
+def sweep_configs(alpha: float, gamma: float, self_weight=None, radius=None, beta=None) -> list:
+    """Every learning update the package offers, at one ``(alpha, gamma)``.
+
+    ``self_weight``, ``radius``, ``beta``: None keeps the config dataclasses' defaults.
+    """
+
+    def given(**options):
+        return {k: v for k, v in options.items() if v is not None}
 
     common = {"alpha": alpha, "gamma": gamma}
     return [
         DCMConfig(correlation="uniform", **common),
-        DCMConfig(correlation="self", self_weight=self_weight, **common),
-        DCMConfig(correlation="neighbors", radius=radius, **common),
+        DCMConfig(correlation="self", **given(self_weight=self_weight), **common),
+        DCMConfig(correlation="neighbors", **given(radius=radius), **common),
         IQLConfig(**common),
-        HystereticConfig(beta=beta, **common),
+        HystereticConfig(**given(beta=beta), **common),
         VDNConfig(step="joint", **common),
         VDNConfig(step="per_robot", **common),
     ]
@@ -293,7 +296,9 @@ def random_bound_check(n: int, alpha: float, gamma: float, generator, count: int
     }
 
 
-def sweep(alpha: float, gamma: float, n: int, *, self_weight=0.5, radius=2.0, beta=0.1, **options):
+def sweep(
+    alpha: float, gamma: float, n: int, *, self_weight=None, radius=None, beta=None, **options
+):
     """``analyze`` for every config of :func:`sweep_configs`, plus the random-matrix check."""
     configs = sweep_configs(alpha, gamma, self_weight=self_weight, radius=radius, beta=beta)
     generator = torch.Generator().manual_seed(options.get("seed", 0))

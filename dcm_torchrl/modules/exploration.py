@@ -22,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
+from dcm_torchrl.compiled import DeviceValue
 from dcm_torchrl.rng import CounterRNG, env_keys
 
 Random = CounterRNG | torch.Generator
@@ -170,24 +171,10 @@ class _ActionSelector(TensorDictModuleBase):
         self.seeds = [int(s) for s in seeds]
         self.device = torch.device(device)
         self.rng = CounterRNG(torch.zeros(0, dtype=torch.int64, device=self.device))
-        self._value: float | None = None
-        # float64, so that it rounds to a float32 q exactly as a Python float does, and to a
-        # float64 q not at all.
-        self._value_t = torch.zeros((), dtype=torch.float64, device=self.device)
+        # Sampling reads the device tensor, so that a compiled step sees every new value of a
+        # schedule without recompiling (dcm_torchrl.compiled); users read the host float.
+        self.value = DeviceValue(value if schedule is None else schedule(0), self.device)
         self.schedule = schedule
-        self._set_value(value if schedule is None else schedule(0))
-
-    def _set_value(self, value: float) -> None:
-        """Sets the exploration parameter (temperature, epsilon) on the host and the device.
-
-        Sampling reads the 0-dim device tensor, so a compiled step sees every new value of a
-        schedule without recompiling; the host float is what users read, and spares the
-        in-place write when a value does not change.
-        """
-        value = float(value)
-        if value != self._value:
-            self._value = value
-            self._value_t.fill_(value)
 
     def generator_for(self, rows: int) -> CounterRNG:
         """The stream for a batch of ``rows`` environments (keys made when the size changes)."""
@@ -210,7 +197,7 @@ class _ActionSelector(TensorDictModuleBase):
     def set_step(self, step: int) -> None:
         """Moves the exploration parameter along its schedule (called once per training step)."""
         if self.schedule is not None:
-            self._set_value(self.schedule(step))
+            self.value.set(self.schedule(step))
 
     def select(self, q: torch.Tensor) -> torch.Tensor:
         """Actions ``[*B, n]`` for action values ``[*B, n, A]`` (greedy when evaluating)."""
@@ -233,10 +220,10 @@ class BoltzmannPolicy(_ActionSelector):
             raise ValueError(f"temperature must be > 0, got {temperature}")
         super().__init__(temperature, schedule, **kwargs)
 
-    temperature = property(lambda self: self._value, lambda self, v: self._set_value(v))
+    temperature = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: boltzmann_sample(q, self._value_t, rng))
+        return self._draw(q, lambda rng: boltzmann_sample(q, self.value.tensor, rng))
 
 
 class EpsilonGreedyPolicy(_ActionSelector):
@@ -247,7 +234,7 @@ class EpsilonGreedyPolicy(_ActionSelector):
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
         super().__init__(epsilon, schedule, **kwargs)
 
-    epsilon = property(lambda self: self._value, lambda self, v: self._set_value(v))
+    epsilon = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self._value_t, rng))
+        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self.value.tensor, rng))

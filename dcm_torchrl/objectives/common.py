@@ -43,10 +43,10 @@ class MultiRobotTDLoss(LossModule):
             (a :class:`~dcm_torchrl.modules.QTable`, or a network with the same signature).
         gamma: discount factor in ``[0, 1)``.
         waiting: how waiting robots take part, one of ``"frozen"``, ``"excluded"``, ``"learn"``.
+        waiting_reward: the reward of a waiting robot under ``waiting="learn"``.
 
     The values are not checked here: they come validated from the algorithm's config dataclass
     (:mod:`dcm_torchrl.config`), the one place that says what is allowed.
-        waiting_reward: the reward of a waiting robot under ``waiting="learn"``.
     """
 
     @dataclass

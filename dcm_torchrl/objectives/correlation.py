@@ -159,18 +159,24 @@ class NeighborCorrelation(nn.Module):
 
 
 #: Registry: config name -> builder ``(n_agents, **options) -> Correlation``.
-#: ``dtype`` is the precision the matrix is computed in (StaticCorrelation stores float32).
-CORRELATIONS = {
-    "uniform": lambda n, dtype=None, **_: StaticCorrelation(uniform(n, dtype)),
-    "identity": lambda n, dtype=None, **_: StaticCorrelation(identity(n, dtype)),
-    "self": lambda n, self_weight=0.5, dtype=None, **_: StaticCorrelation(
-        self_weighted(n, self_weight, dtype)
-    ),
-    "neighbors": lambda n, radius=2.0, **_: NeighborCorrelation(n, radius),
+#: The fixed matrices by config name: ``(n, self_weight, dtype) -> f [n, n]``, in ``dtype`` (the
+#: theory tool builds them in float64; :class:`StaticCorrelation` stores float32).
+MATRICES = {
+    "uniform": lambda n, self_weight, dtype=None: uniform(n, dtype),
+    "identity": lambda n, self_weight, dtype=None: identity(n, dtype),
+    "self": lambda n, self_weight, dtype=None: self_weighted(n, self_weight, dtype),
 }
+#: Every correlation a config can name: the fixed matrices and the dynamic ``neighbors``.
+CORRELATIONS = (*MATRICES, "neighbors")
 
 
-def make_correlation(name: str, n_agents: int, **options) -> nn.Module:
-    if name not in CORRELATIONS:
+def make_correlation(
+    name: str, n_agents: int, self_weight: float = 0.5, radius: float = 2.0, dtype=None
+) -> nn.Module:
+    """The correlation module a config names (``algo.correlation``, ``algo.self_weight``,
+    ``algo.radius``); ``dtype``: the precision a fixed matrix is computed in."""
+    if name == "neighbors":
+        return NeighborCorrelation(n_agents, radius)
+    if name not in MATRICES:
         raise ValueError(f"unknown correlation {name!r}; choose one of {sorted(CORRELATIONS)}")
-    return CORRELATIONS[name](n_agents, **options)
+    return StaticCorrelation(MATRICES[name](n_agents, self_weight, dtype))

@@ -32,7 +32,7 @@ class TabularQUpdate:
     """Applies a loss module's TD errors to a :class:`QTable` in place.
 
     Args:
-        loss_module: provides ``td_error`` (e.g. :class:`~dcm_torchrl.objectives.MultiQLoss`)
+        loss_module: provides ``td_error`` (e.g. :class:`~dcm_torchrl.objectives.DCMLoss`)
             and owns ``q_network``, which must be a :class:`QTable`.
         alpha: learning rate in ``(0, 1]``.
         beta: learning rate for negative TD errors (hysteretic learning); ``None``: ``alpha``.
