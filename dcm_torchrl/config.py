@@ -21,6 +21,7 @@ from dcm_torchrl.envs import ENVS, BoxPushingConfig, MovingTargetConfig
 from dcm_torchrl.objectives.common import WAITING_MODES
 from dcm_torchrl.objectives.correlation import CORRELATIONS
 from dcm_torchrl.objectives.vdn import VDN_STEPS
+from dcm_torchrl.rng import run_seeds
 
 __all__ = [
     "ENV_CONFIGS",
@@ -177,7 +178,7 @@ class TrainConfig:
     @property
     def run_seeds(self) -> list[int]:
         """The seed of each independent run: ``seed, seed + 1, ...``."""
-        return [self.seed + r for r in range(self.runs)]
+        return run_seeds(self.seed, self.runs)
 
     def __post_init__(self):
         _check(self.robots >= 1, f"robots={self.robots} is not allowed; it must be >= 1")

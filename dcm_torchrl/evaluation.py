@@ -15,7 +15,7 @@ import torch
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.metrics import per_1000_steps, success_metric
 from dcm_torchrl.modules import greedy_random_ties
-from dcm_torchrl.rng import CounterRNG, env_keys
+from dcm_torchrl.rng import CounterRNG, env_keys, run_seeds
 
 
 class GreedyEvaluator:
@@ -28,7 +28,7 @@ class GreedyEvaluator:
 
     def __init__(self, env: MultiRobotGridEnv, seed: int):
         self.env = env
-        seeds = [seed + r for r in range(env.n_runs)]
+        seeds = run_seeds(seed, env.n_runs)
         self.rng = CounterRNG(env_keys(seeds, env.envs_per_run, device=env.device))
 
     @torch.no_grad()

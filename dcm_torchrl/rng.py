@@ -56,6 +56,11 @@ def seed_key(seed: int) -> int:
             return key
 
 
+def run_seeds(seed: int, runs: int) -> list[int]:
+    """The seeds of ``runs`` independent runs started from ``seed``: ``seed, seed + 1, ...``."""
+    return [int(seed) + r for r in range(runs)]
+
+
 def env_keys(
     seeds: list[int], per_run: int, offset: int = 0, device: torch.device | str = "cpu"
 ) -> torch.Tensor:

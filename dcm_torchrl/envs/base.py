@@ -38,7 +38,7 @@ from torchrl.envs import EnvBase
 
 from dcm_torchrl.compiled import host_read_is_free
 from dcm_torchrl.envs import grid
-from dcm_torchrl.rng import CounterRNG, env_keys
+from dcm_torchrl.rng import CounterRNG, env_keys, run_seeds
 from dcm_torchrl.transition import Transition
 
 State = dict[str, torch.Tensor]
@@ -356,7 +356,7 @@ class MultiRobotGridEnv(EnvBase):
         """Run ``r`` gets seed ``seed + r`` (see :meth:`set_run_seeds`)."""
         if seed is None:
             seed = int(torch.empty((), dtype=torch.int64).random_().item())
-        self.set_run_seeds([seed + r for r in range(self.n_runs)])
+        self.set_run_seeds(run_seeds(seed, self.n_runs))
 
     def set_run_seeds(self, seeds: list[int]) -> None:
         """Gives run ``r`` the random streams of a run seeded ``seeds[r]``, restarting the clock.
