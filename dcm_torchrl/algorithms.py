@@ -30,6 +30,7 @@ from dcm_torchrl.config import (
     VDNConfig,
 )
 from dcm_torchrl.envs import MultiRobotGridEnv
+from dcm_torchrl.learners import Learner, NoUpdate, TabularLearner
 from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy, QTable, Schedule
 from dcm_torchrl.objectives import (
     DCMLoss,
@@ -41,23 +42,6 @@ from dcm_torchrl.objectives import (
 )
 from dcm_torchrl.objectives.correlation import MATRICES, identity, neighbors
 from dcm_torchrl.objectives.linearised import update_matrix, vdn_update
-from dcm_torchrl.transition import Transition
-
-
-class NoUpdate:
-    """The update of a fixed policy: changes nothing, reports no updated entries."""
-
-    def step(self, t: Transition) -> dict[str, torch.Tensor]:
-        zeros = torch.zeros_like(t.reward)  # [B, n]
-        return {"dq": zeros, "share": zeros}
-
-
-@dataclass
-class Learner:
-    q_table: QTable
-    loss: MultiRobotTDLoss | None
-    update: TabularQUpdate | NoUpdate
-    policy: BoltzmannPolicy | EpsilonGreedyPolicy
 
 
 # ---------------------------------------------------------------------------- builders
@@ -104,7 +88,7 @@ def _tabular_learner(
         beta=cfg.beta,
         duplicates=env.envs_per_run > 1,
     )
-    return Learner(q_table, loss, update, make_policy(cfg, seed, env.device))
+    return TabularLearner(q_table, loss, update, make_policy(cfg, seed, env.device))
 
 
 def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
@@ -140,7 +124,7 @@ def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed, dtype=No
     env.reset()  # the reference may depend on the episode layout (the box's cell)
     # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
     policy = BoltzmannPolicy(1e-3, seeds=_seeds(seed), device=env.device)
-    return Learner(q_table=reference_table(env), loss=None, update=NoUpdate(), policy=policy)
+    return TabularLearner(reference_table(env), loss=None, update=NoUpdate(), policy=policy)
 
 
 # ---------------------------------------------------------------------------- linearisations

@@ -143,10 +143,10 @@ class Trainer:
         the exploration parameter) is a device tensor.
         """
         observation, _ = self.env.observation()  # [B, n]
-        q = self.learner.q_table(observation)  # [B, n, A]
+        q = self.learner.action_values(observation)  # [B, n, A]
         action = self.learner.policy.sample(q)  # [B, n]
         t = self.env.step_tensors(action)
-        stats = self.learner.update.step(t)
+        stats = self.learner.update(t)  # dq, share [B, n]
         self.metrics.record(t, stats, self.env.phase_of(t.observation))
         self.env.reset_finished(t.terminated | t.truncated)
         return t
@@ -205,20 +205,13 @@ class Trainer:
             else:
                 config = self._config_dict()
                 self.summaries = [aggregate_summary(per_run, cfg.seed, self.run_seeds, config)]
-            tables = self.learner.q_table.run_tables()  # [R, n, S, A]
             for r, d in enumerate(dirs):
                 writers[r].close()
-                table = tables[r] if separate else tables
-                write_results(d, self._table_state(table), self.summaries[r])
+                state = self.learner.run_state(r if separate else None)
+                write_results(d, state, self.summaries[r])
         if interrupted:
             raise KeyboardInterrupt
         return self.summaries[0]
-
-    def _table_state(self, table: torch.Tensor) -> dict:
-        """What ``qtable.pt`` holds: a ``QTable`` state dict (``[n, S, A]`` for one run)."""
-        if self.n_runs == 1:
-            return self.learner.q_table.state_dict()
-        return {"table": table.detach().clone()}
 
     # ------------------------------------------------------------------ evaluation
     def reference_evaluation(self, run: int = 0) -> dict[str, float]:
@@ -240,7 +233,7 @@ class Trainer:
 
     def evaluate(self, writers=()) -> list[dict[str, float]]:
         """Greedy evaluation of the current tables, per run, logged under ``eval/``."""
-        results = self.evaluator.evaluate(self.learner.q_table, self.cfg.eval_steps)
+        results = self.evaluator.evaluate(self.learner.action_values, self.cfg.eval_steps)
         for r, result in enumerate(results):
             result.update(self._reference_evaluations()[r])
             if "steps_to_finish" in result and "shortest_steps" in result:
@@ -280,12 +273,7 @@ class Trainer:
         One reduction per logging window, off the hot path. Training goes on, so that the
         curves show what a diverged learner does, and the summary says when it happened.
         """
-        table = self.learner.q_table.table.detach()
-        # The sum of a run's table is finite iff every entry is (NaN and inf propagate), unless
-        # it overflows: that needs entries of about 3e38 / table size (1e34 for the moving
-        # target's 8 robots), a divergence in any case. One pass, no mask.
-        finite = table.flatten(start_dim=table.dim() - 3).sum(-1).isfinite()  # [R] or []
-        for run, ok in enumerate(finite.reshape(-1).tolist()):
+        for run, ok in enumerate(self.learner.finite_runs().tolist()):
             if not ok and self.diverged_at[run] is None:
                 self.diverged_at[run] = self.step_count
                 warnings.warn(

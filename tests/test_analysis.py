@@ -195,7 +195,7 @@ def test_real_update_follows_the_linear_model(label, cfg, matrix, position):
         assert close(f[:3, :3], torch.full((3, 3), 1 / 3, dtype=D), atol=1e-7)
         assert f[:3, 3:].abs().sum() == 0
     system = an.update_matrix(f, alpha, gamma)
-    history = an.iterate_update(learner.update, t, 120)  # [121, n], from Q = 0
+    history = an.iterate_update(learner, t, 120)  # [121, n], from Q = 0
 
     # 1. step by step, the code *is* the affine map Q -> (I + A) Q + alpha R
     assert close(history[1:], history[:-1] @ system.M.T + system.B @ reward, atol=1e-12)
@@ -224,7 +224,7 @@ def test_lockstep_environments_do_not_change_the_trajectory():
     for num_envs in (1, 4):
         learner = an.self_loop_learner(DCMConfig(), n)
         t = an.self_loop_transition(reward, num_envs=num_envs)
-        runs.append(an.iterate_update(learner.update, t, 20))
+        runs.append(an.iterate_update(learner, t, 20))
     assert close(runs[0], runs[1], atol=1e-14)
 
 

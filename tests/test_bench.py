@@ -689,7 +689,7 @@ def test_references_update_like_the_package_learner():
                 place(env, [[5, 5]] * (n - 1) + [[5, 4]], [5, 5], [True] * (n - 1) + [False])
                 action[:, -1] = 3  # right, onto the target
             t = env.step_tensors(action)
-            learner.update.step(t)
+            learner.update(t)
             x = (t.observation, t.waiting, t.action, t.reward, t.next_observation, t.terminated)
             raw.update(*x)
             torch.testing.assert_close(raw.q.view_as(table), table, rtol=1e-6, atol=1e-4)

@@ -94,17 +94,17 @@ def single_thread():
 
 
 @torch.no_grad()
-def iterate_update(update, transition: Transition, steps: int) -> torch.Tensor:
-    """Runs ``update.step(transition)`` ``steps`` times; the visited entries, ``[steps + 1, n]``."""
+def iterate_update(learner, transition: Transition, steps: int) -> torch.Tensor:
+    """Runs ``learner.update(transition)`` ``steps`` times; the visited entries, ``[steps + 1, n]``."""
     obs, act = transition.observation[:1], transition.action[:1]  # [1, n]
 
     def entries():
-        return update.table(obs).gather(-1, act.unsqueeze(-1))[0, :, 0].clone()  # [n]
+        return learner.action_values(obs).gather(-1, act.unsqueeze(-1))[0, :, 0].clone()  # [n]
 
     history = [entries()]
     with single_thread():
         for _ in range(steps):
-            update.step(transition)
+            learner.update(transition)
             history.append(entries())
     return torch.stack(history)  # [steps + 1, n]
 
@@ -145,7 +145,7 @@ def empirical_check(
     t = self_loop_transition(reward, position=position, terminal=terminal)
     f = used_correlation(learner, t)
     pieces = linearise(cfg, n, f, terminal=terminal)
-    history = iterate_update(learner.update, t, steps)  # [steps + 1, n]
+    history = iterate_update(learner, t, steps)  # [steps + 1, n]
     first = pieces[0][3]
     q_star = fixed_point(first, reward, q0)
     if theory_of(cfg).team:

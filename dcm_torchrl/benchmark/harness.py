@@ -167,7 +167,7 @@ def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> 
 
     def with_action(i):
         observation, _ = env.observation()  # [B, n]
-        q = learner.q_table(observation)  # [B, n, A]
+        q = learner.action_values(observation)  # [B, n, A]
         t = env.step_tensors(learner.policy.sample(q))
         env.reset_finished(t.terminated | t.truncated)
 
