@@ -16,13 +16,38 @@ methods.
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.objectives import SoftUpdate
 
 from dcm_torchrl.modules import QTable
 from dcm_torchrl.modules.exploration import _ActionSelector
 from dcm_torchrl.objectives import MultiRobotTDLoss, TabularQUpdate
 from dcm_torchrl.transition import Transition
+
+
+def tensordict_from_transition(t: Transition, keys) -> TensorDict:
+    """The lean :class:`Transition` in TorchRL's layout, under a loss module's keys ``[B]``."""
+    B, n = t.observation.shape
+    td = TensorDict(
+        {
+            keys.observation: t.observation,
+            keys.waiting: t.waiting,
+            keys.action: t.action,
+            "next": {
+                keys.observation: t.next_observation,
+                keys.waiting: t.next_waiting,
+                keys.reward: t.reward.unsqueeze(-1),
+                keys.terminated: t.terminated.unsqueeze(-1),
+                "truncated": t.truncated.unsqueeze(-1),
+                keys.position: t.next_position,
+            },
+        },
+        batch_size=[B],
+        device=t.observation.device,
+    )
+    return td
 
 
 def transition_from_tensordict(batch: TensorDictBase, keys) -> Transition:
@@ -142,3 +167,89 @@ class TabularLearner(Learner):
             return self.q_table.state_dict()
         tables = self.q_table.run_tables()
         return {"table": (tables if run is None else tables[run]).detach().clone()}
+
+
+class NeuralLearner(Learner):
+    """A Q network trained by gradient descent on the same TD objective as the table.
+
+    The loss module (built with ``delay_value=True``) bootstraps on TorchRL target parameters,
+    ``y_i = R_i + gamma sum_j f(i, j) max_a Q'_j(s'_j, a)``; :meth:`update` stores the batch in a
+    replay buffer on the device and, once it holds ``learning_starts`` transitions, takes
+    ``updates_per_step`` Adam steps on sampled minibatches, each followed by a ``SoftUpdate`` of
+    the target parameters.
+
+    Args:
+        q_network: ``[*B, n] -> [*B, n, A]`` (e.g. :class:`~dcm_torchrl.modules.OneHotMLP`),
+            the loss module's ``q_network``.
+        loss: a :class:`~dcm_torchrl.objectives.MultiRobotTDLoss` with ``delay_value=True``.
+        policy: the exploration policy.
+        lr, batch_size, buffer_size, learning_starts, updates_per_step, tau: as named; they come
+            validated from the learner's config.
+    """
+
+    def __init__(
+        self,
+        q_network: nn.Module,
+        loss: MultiRobotTDLoss,
+        policy: _ActionSelector,
+        *,
+        lr: float = 1e-3,
+        batch_size: int = 256,
+        buffer_size: int = 100_000,
+        learning_starts: int = 1_000,
+        updates_per_step: int = 1,
+        tau: float = 0.01,
+        device: torch.device | str = "cpu",
+    ):
+        super().__init__()
+        if not loss.delay_value:
+            raise ValueError("NeuralLearner needs a loss built with delay_value=True")
+        self.q_network = q_network
+        self.loss = loss
+        self.policy = policy
+        self.optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
+        self.target_updater = SoftUpdate(loss, tau=tau)
+        self.buffer = TensorDictReplayBuffer(
+            storage=LazyTensorStorage(buffer_size, device=device), batch_size=batch_size
+        )
+        self.learning_starts = max(int(learning_starts), int(batch_size))
+        self.updates_per_step = int(updates_per_step)
+
+    def action_values(self, observation: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.q_network(observation)  # [B, n, A]
+
+    def loss_keys(self):
+        return self.loss.tensor_keys
+
+    def update(self, batch: TensorDictBase | Transition) -> dict[str, torch.Tensor]:
+        """Stores ``batch`` ``[B]`` and learns from the buffer; ``loss`` is NaN before it starts.
+
+        ``dq`` and ``share`` are zeros: a network has no per-entry change to report, so the
+        trainer's dQ curves are NaN (no updated entries) for a network learner.
+        """
+        if isinstance(batch, Transition):
+            batch = tensordict_from_transition(batch, self.loss_keys())
+        self.buffer.extend(batch.exclude("collector", "_reset"))
+        B, n = batch.get(self.loss_keys().observation).shape
+        zeros = torch.zeros(B, n, device=batch.device)
+        loss = torch.full((), float("nan"), device=batch.device)
+        if len(self.buffer) >= self.learning_starts:
+            for _ in range(self.updates_per_step):
+                loss = self.loss(self.buffer.sample())["loss_value"]
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                self.target_updater.step()
+            loss = loss.detach()
+        return {"dq": zeros, "share": zeros, "loss": loss}
+
+    def step(self, t: Transition) -> dict[str, torch.Tensor]:
+        return self.update(t)
+
+    def finite_runs(self) -> torch.Tensor:
+        finite = torch.stack([p.detach().isfinite().all() for p in self.loss.parameters()])
+        return finite.all().reshape(1)  # [1]: one run
+
+    def run_state(self, run: int | None = None) -> dict:
+        return {"q_network": self.q_network.state_dict()}

@@ -8,8 +8,10 @@ from tensordict.nn import TensorDictSequential
 
 from dcm_torchrl.algorithms import build_learner
 from dcm_torchrl.envs import MovingTargetEnv, make_env
-from dcm_torchrl.learners import Learner, TabularLearner
-from dcm_torchrl.modules import q_value_module
+from dcm_torchrl.evaluation import GreedyEvaluator
+from dcm_torchrl.learners import Learner, NeuralLearner, TabularLearner, tensordict_from_transition
+from dcm_torchrl.modules import EpsilonGreedyPolicy, OneHotMLP, QTable, Schedule, q_value_module
+from dcm_torchrl.objectives import DCMLoss, make_correlation
 
 
 def _learner_and_env(*overrides, num_envs=8):
@@ -82,3 +84,92 @@ def test_the_tabular_dcm_trains_from_a_torchrl_collector_and_replay_buffer():
     table = learner.q_table.table
     assert torch.isfinite(table).all() and (table != before).sum() > 50
     assert isinstance(learner, TabularLearner)
+
+
+# ---------------------------------------------------------------------------- network learners
+def _neural(correlation="uniform", *, tau=0.02, learning_starts=256, batch_size=128, seed=1):
+    env = MovingTargetEnv(n_robots=2, num_envs=16, grid_size=4, max_steps=100, seed=seed)
+    torch.manual_seed(seed)
+    net = OneHotMLP(2, env.n_states, 4, depth=1, num_cells=64)
+    loss = DCMLoss(net, make_correlation(correlation, 2), gamma=0.9, delay_value=True)
+    policy = EpsilonGreedyPolicy(1.0, schedule=Schedule(1.0, 0.05, 700), seeds=[seed])
+    learner = NeuralLearner(
+        net, loss, policy, lr=3e-3, batch_size=batch_size, learning_starts=learning_starts, tau=tau
+    )
+    return env, learner
+
+
+def test_the_neural_target_is_the_tabular_one_for_a_lookup_network():
+    """With the network a lookup table (a QTable), the network loss's TD errors, bootstrapped on
+    its target parameters (a copy at the start), are the tabular loss's."""
+    env = MovingTargetEnv(n_robots=3, num_envs=32, grid_size=3, seed=0)
+    g = torch.Generator().manual_seed(0)
+    values = torch.randn(3, env.n_states, 4, generator=g)
+    tables = [QTable(3, env.n_states, 4) for _ in range(2)]
+    for table in tables:
+        table.table.data.copy_(values)
+    f = make_correlation("self", 3, self_weight=0.6)
+    tabular = DCMLoss(tables[0], f, gamma=0.9, waiting="excluded")
+    neural = DCMLoss(tables[1], f, gamma=0.9, waiting="excluded", delay_value=True)
+    batch = env.rollout(5).reshape(-1)  # [160] random joint steps
+    assert torch.equal(tabular(batch)["td_error"], neural(batch)["td_error"])
+    assert torch.equal(tabular(batch)["loss_value"], neural(batch)["loss_value"])
+    # The target network is the table's values, not the table itself: changing the online
+    # values changes Q(s, a) but not the bootstrap.
+    with torch.no_grad():
+        tables[1].table.add_(1.0)
+    shifted = neural(batch)["td_error"]
+    assert torch.allclose(shifted, tabular(batch)["td_error"] - 1.0, atol=1e-5)
+
+
+def test_target_parameters_move_only_through_the_soft_update():
+    env, learner = _neural(tau=0.1, learning_starts=16, batch_size=16)
+    loss = learner.loss
+    target = loss.target_q_network_params.clone()
+    online = loss.q_network_params.detach().clone()
+    # An optimiser step alone leaves the target where it was.
+    env.reset()
+    obs, _ = env.observation()
+    batch = tensordict_from_transition(env.step_tensors(torch.zeros_like(obs)), loss.tensor_keys)
+    loss(batch)["loss_value"].backward()
+    learner.optimizer.step()
+    assert (loss.target_q_network_params == target).all()
+    assert not (loss.q_network_params.detach() == online).all()
+    # update(): Adam steps, each followed by target <- (1 - tau) target + tau online.
+    target = loss.target_q_network_params.clone()
+    stats = learner.update(batch)
+    assert torch.isfinite(stats["loss"])
+    expected = target.apply(lambda t, o: 0.9 * t + 0.1 * o, loss.q_network_params.detach())
+    assert all(
+        torch.allclose(a, b, atol=1e-6)
+        for a, b in zip(
+            loss.target_q_network_params.values(True, True),
+            expected.values(True, True),
+            strict=True,
+        )
+    )
+
+
+def test_a_network_learns_to_capture_on_a_small_grid():
+    """Neural DCM (uniform f) and neural IQL (f = I), trained from a fresh MLP for 1000 joint
+    steps of 16 envs on a 4 x 4 grid: the greedy policy catches the target far more often than
+    the untrained one (measured: ~5 -> ~300 per 1000 steps; asserted with a wide margin)."""
+    for correlation in ("uniform", "identity"):
+        env, learner = _neural(correlation)
+        evaluation = MovingTargetEnv(n_robots=2, num_envs=16, grid_size=4, max_steps=100, seed=9)
+        evaluator = GreedyEvaluator(evaluation, seed=7)
+
+        def captures(evaluator=evaluator, learner=learner):
+            return evaluator.evaluate(learner.action_values, 300)[0]["captures_per_1000_steps"]
+
+        before = captures()
+        env.reset()
+        for k in range(1000):
+            learner.policy.set_step(k)
+            obs, _ = env.observation()
+            t = env.step_tensors(learner.policy.sample(learner.action_values(obs)))
+            learner.update(t)
+            env.reset_finished(t.terminated | t.truncated)
+        after = captures()
+        assert after > 100 and after > 5 * before, (correlation, before, after)
+        assert bool(learner.finite_runs().all())

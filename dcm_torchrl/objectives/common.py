@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.objectives import LossModule
@@ -44,6 +44,10 @@ class MultiRobotTDLoss(LossModule):
         gamma: discount factor in ``[0, 1)``.
         waiting: how waiting robots take part, one of ``"frozen"``, ``"excluded"``, ``"learn"``.
         waiting_reward: the reward of a waiting robot under ``waiting="learn"``.
+        delay_value: bootstrap on target parameters (a network learner), kept as TorchRL's
+            ``target_q_network_params`` and moved by ``SoftUpdate`` / ``HardUpdate``.
+        double_q: with ``delay_value``, the target network evaluates the online network's
+            greedy next action.
 
     The values are not checked here: they come validated from the algorithm's config dataclass
     (:mod:`dcm_torchrl.config`), the one place that says what is allowed.
@@ -72,6 +76,9 @@ class MultiRobotTDLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    q_network: nn.Module
+    q_network_params: TensorDictParams  # with delay_value (convert_to_functional)
+    target_q_network_params: TensorDictParams
 
     def __init__(
         self,
@@ -80,16 +87,25 @@ class MultiRobotTDLoss(LossModule):
         gamma: float,
         waiting: str = "frozen",
         waiting_reward: float = -1.0,
+        delay_value: bool = False,
+        double_q: bool = False,
     ):
         super().__init__()
-        self.q_network = q_network
+        self.delay_value = bool(delay_value)
+        self.double_q = bool(double_q)
+        if self.delay_value:
+            # TorchRL's own mechanism: the parameters become `q_network_params`, a detached copy
+            # `target_q_network_params` (moved only by a SoftUpdate / HardUpdate on this loss).
+            self.convert_to_functional(q_network, "q_network", create_target_params=True)
+        else:
+            self.q_network = q_network
         self.gamma = float(gamma)
         self.waiting = waiting
         self.waiting_reward = float(waiting_reward)
 
     @property
     def functional(self) -> bool:
-        return False
+        return self.delay_value
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -131,14 +147,32 @@ class MultiRobotTDLoss(LossModule):
         raise NotImplementedError
 
     # ------------------------------------------------------------------ LossModule contract
+    def next_action_values(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``Q'_j(s'_j, .)`` ``[B, n, A]``, the values the target bootstraps on (no gradient).
+
+        The network itself; with ``delay_value`` its target parameters; with ``double_q`` too,
+        the target's values everywhere but at the online network's greedy action, so that the
+        target's ``max`` is ``Q'(s', argmax_a Q(s', a))`` (van Hasselt et al., 2016).
+        """
+        with torch.no_grad():
+            if not self.delay_value:
+                return self.q_network(next_observation)
+            with self.target_q_network_params.to_module(self.q_network):
+                target = self.q_network(next_observation)  # [B, n, A]
+            if not self.double_q:
+                return target
+            online = self.q_network(next_observation)  # [B, n, A]
+            greedy = online.argmax(-1, keepdim=True)  # [B, n, 1]
+            chosen = torch.full_like(target, -torch.inf).scatter(-1, greedy, 0.0)
+            return target + chosen  # -inf except at the online greedy action
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         keys = self.tensor_keys
         observation = tensordict.get(keys.observation)  # [B, n]
         action = tensordict.get(keys.action)  # [B, n]
         q = self.q_network(observation)  # [B, n, A]
         q_taken = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)  # [B, n]
-        with torch.no_grad():
-            next_q = self.q_network(tensordict.get(("next", keys.observation)))  # [B, n, A]
+        next_q = self.next_action_values(tensordict.get(("next", keys.observation)))  # [B, n, A]
         delta, update = self.td_error(
             q_taken,
             next_q,
