@@ -4,6 +4,7 @@ defaults:
   - _self_
   - env: moving_target
   - algo: dcm
+  - q: table                                # the Q function: table (the paper's) or mlp
   # Run settings of the env (e.g. box pushing: 2 robots) when conf/env_defaults/<env>.yaml exists.
   - optional env_defaults: ${env}
   # Tuned settings for an (env, algo) pair when conf/preset/<env>_<algo>.yaml exists;

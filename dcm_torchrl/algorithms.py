@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from torch import nn
 
 from dcm_torchrl.config import (
     DCMConfig,
@@ -30,8 +31,8 @@ from dcm_torchrl.config import (
     VDNConfig,
 )
 from dcm_torchrl.envs import MultiRobotGridEnv
-from dcm_torchrl.learners import Learner, NoUpdate, TabularLearner
-from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy, QTable, Schedule
+from dcm_torchrl.learners import Learner, NeuralLearner, NoUpdate, TabularLearner
+from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy, OneHotMLP, QTable, Schedule
 from dcm_torchrl.objectives import (
     DCMLoss,
     MultiRobotTDLoss,
@@ -68,7 +69,7 @@ def make_policy(
     return EpsilonGreedyPolicy(cfg.epsilon, schedule=schedule, seeds=seeds, device=device)
 
 
-def _tabular_learner(
+def _learner(
     cfg: TabularQConfig,
     env: MultiRobotGridEnv,
     seed,
@@ -76,37 +77,67 @@ def _tabular_learner(
     *loss_args,
     alpha: float | None = None,
     dtype: torch.dtype | None = None,
+    q=None,
 ) -> Learner:
-    """The shared mechanism: a table, a TD formula (``loss_class``), the exact step, a policy."""
+    """The shared mechanism: a Q function (``q``: tables, or a network), a TD formula
+    (``loss_class``), how it learns (the exact step, or Adam on the loss), a policy."""
+    policy = make_policy(cfg, seed, env.device)
+    options = {"gamma": cfg.gamma, "waiting": cfg.waiting, "waiting_reward": cfg.waiting_reward}
+    if q is not None and q.name == "mlp":
+        network = OneHotMLP(
+            env.n_robots,
+            env.n_states,
+            env.n_actions,
+            depth=q.depth,
+            num_cells=q.num_cells,
+            activation=ACTIVATIONS[q.activation],
+            share_params=q.share_params,
+            device=env.device,
+        )
+        loss = loss_class(network, *loss_args, **options, delay_value=True, double_q=q.double_q)
+        return NeuralLearner(
+            network,
+            loss,
+            policy,
+            lr=q.lr,
+            batch_size=q.batch_size,
+            buffer_size=q.buffer_size,
+            learning_starts=q.learning_starts,
+            updates_per_step=q.updates_per_step,
+            tau=q.tau,
+            device=env.device,
+        )
     q_table = _table(env, init=cfg.init_q, dtype=dtype)
-    loss = loss_class(
-        q_table, *loss_args, gamma=cfg.gamma, waiting=cfg.waiting, waiting_reward=cfg.waiting_reward
-    )
+    loss = loss_class(q_table, *loss_args, **options)
     update = TabularQUpdate(
         loss,
         alpha=cfg.alpha if alpha is None else alpha,
         beta=cfg.beta,
         duplicates=env.envs_per_run > 1,
     )
-    return TabularLearner(q_table, loss, update, make_policy(cfg, seed, env.device))
+    return TabularLearner(q_table, loss, update, policy)
 
 
-def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+#: ``q.activation`` -> module class.
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:
     f = make_correlation(
         cfg.correlation, env.n_robots, self_weight=cfg.self_weight, radius=cfg.radius, dtype=dtype
     )
-    return _tabular_learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype)
+    return _learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype, q=q)
 
 
-def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:
     """Independent Q-learning is DCM with ``f = I`` (and hysteretic learners IQL with ``beta``)."""
     f = make_correlation("identity", env.n_robots, dtype=dtype)
-    return _tabular_learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype)
+    return _learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype, q=q)
 
 
-def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:
     alpha = vdn_entry_rate(cfg.alpha, env.n_robots, cfg.step)
-    return _tabular_learner(cfg, env, seed, VDNLoss, alpha=alpha, dtype=dtype)
+    return _learner(cfg, env, seed, VDNLoss, alpha=alpha, dtype=dtype, q=q)
 
 
 def reference_table(env: MultiRobotGridEnv) -> QTable:
@@ -120,7 +151,7 @@ def reference_table(env: MultiRobotGridEnv) -> QTable:
     return q_table
 
 
-def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed, dtype=None) -> Learner:
+def build_reference(cfg: ReferenceConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None):
     env.reset()  # the reference may depend on the episode layout (the box's cell)
     # A tiny temperature: greedy, with uniform tie-breaking between equally good moves.
     policy = BoltzmannPolicy(1e-3, seeds=_seeds(seed), device=env.device)
@@ -248,11 +279,12 @@ def algorithm(name: str) -> Algorithm:
 
 
 def build_learner(
-    cfg, env: MultiRobotGridEnv, seed: int | list[int], dtype: torch.dtype | None = None
+    cfg, env: MultiRobotGridEnv, seed: int | list[int], dtype: torch.dtype | None = None, q=None
 ) -> Learner:
-    """The learner of an algorithm config on ``env``.
+    """The learner of an algorithm config on ``env``; ``q``: a Q-function config (default:
+    tables; ``MLPQConfig``: a network, :class:`~dcm_torchrl.learners.NeuralLearner`).
 
     ``dtype`` is the tables' (default: torch's); the correlation matrix stays float32, as the
     loss applies it to the table's dtype (the theory tool reads back the ``f`` actually used).
     """
-    return algorithm(cfg.name).build(cfg, env, seed, dtype=dtype)
+    return algorithm(cfg.name).build(cfg, env, seed, dtype=dtype, q=q)

@@ -26,7 +26,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from dcm_torchrl.algorithms import ALGORITHMS
-from dcm_torchrl.config import ENV_CONFIGS, AnalyzeConfig, TrainConfig
+from dcm_torchrl.config import ENV_CONFIGS, Q_CONFIGS, AnalyzeConfig, TrainConfig
 
 #: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -36,8 +36,8 @@ def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
 
     ``conf/*.yaml`` start from them (``defaults: [<name>_schema, _self_]``): the run
-    (``train_schema``), the theory tool (``analyze_schema``), each env's config and each entry
-    of the algorithm registry.
+    (``train_schema``), the theory tool (``analyze_schema``), each env's config, each entry
+    of the algorithm registry and each Q function (``q=table|mlp``).
     """
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
@@ -46,6 +46,8 @@ def register_configs() -> None:
         cs.store(group="env", name=f"{name}_schema", node=node)
     for name, algorithm in ALGORITHMS.items():
         cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)
+    for name, node in Q_CONFIGS.items():
+        cs.store(group="q", name=f"{name}_schema", node=node)
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,9 @@ __all__ = [
     "DCMConfig",
     "HystereticConfig",
     "IQLConfig",
+    "MLPQConfig",
+    "Q_CONFIGS",
+    "TableQConfig",
     "MovingTargetConfig",
     "ReferenceConfig",
     "TabularQConfig",
@@ -153,6 +156,57 @@ class ReferenceConfig:
     name: str = "reference"
 
 
+# ---------------------------------------------------------------------------- the Q function
+@dataclass
+class TableQConfig:
+    """Per-robot Q tables updated by the exact tabular step (the paper's learner)."""
+
+    name: str = "table"
+
+
+#: Hidden-layer activations a network config can name.
+ACTIVATIONS = ("relu", "tanh", "elu")
+
+
+@dataclass
+class MLPQConfig:
+    """A Q network (TorchRL MultiAgentMLP over the one-hot state) trained with Adam on the
+    algorithm's TD objective, bootstrapping on target parameters (docs/neural.md)."""
+
+    name: str = "mlp"
+    depth: int = 2  # hidden layers
+    num_cells: int = 64  # units per hidden layer
+    activation: str = "relu"  # relu | tanh | elu
+    share_params: bool = True  # one network for all robots, or one each
+    lr: float = 1e-3  # Adam's learning rate, > 0
+    batch_size: int = 256  # transitions per gradient step
+    buffer_size: int = 100_000  # replay buffer capacity (transitions), >= batch_size
+    learning_starts: int = 1_000  # transitions stored before the first gradient step
+    updates_per_step: int = 1  # gradient steps per joint step of the envs
+    tau: float = 0.01  # soft update of the target parameters, in (0, 1]
+    double_q: bool = False  # the target evaluates the online network's greedy next action
+
+    def __post_init__(self):
+        for key in ("depth", "learning_starts"):
+            value = getattr(self, key)
+            _check(value >= 0, f"q.{key}={value} is not allowed; it must be >= 0")
+        for key in ("num_cells", "batch_size", "updates_per_step"):
+            value = getattr(self, key)
+            _check(value >= 1, f"q.{key}={value} is not allowed; it must be >= 1")
+        _check_choice("q.activation", self.activation, ACTIVATIONS)
+        _check(self.lr > 0, f"q.lr={self.lr} is not allowed; it must be > 0")
+        _check(0.0 < self.tau <= 1.0, f"q.tau={self.tau} is not allowed; it must be in (0, 1]")
+        _check(
+            self.buffer_size >= self.batch_size,
+            f"q.buffer_size={self.buffer_size} is not allowed; it must be >= "
+            f"q.batch_size={self.batch_size}",
+        )
+
+
+#: Registry: Q-function config name -> schema.
+Q_CONFIGS: dict[str, type] = {"table": TableQConfig, "mlp": MLPQConfig}
+
+
 # ---------------------------------------------------------------------------- the run
 @dataclass
 class TrainConfig:
@@ -160,6 +214,7 @@ class TrainConfig:
 
     env: Any = MISSING
     algo: Any = MISSING
+    q: Any = MISSING  # the Q function: table (conf/q/table.yaml, the default) | mlp
     robots: int = 8  # number of robots n (the paper uses 2, 4, 8)
     seed: int = 0  # seeds the environments and action selection (run r of `runs`: seed + r)
     num_envs: int = 16  # environments in lockstep feeding one shared set of Q tables (per run)
@@ -197,6 +252,21 @@ class TrainConfig:
             value = getattr(self, key)
             minimum = 0 if key == "eval_interval" else 1
             _check(value >= minimum, f"{key}={value} is not allowed; it must be >= {minimum}")
+        if self.q == MISSING:  # built in Python rather than composed: the tables
+            self.q = TableQConfig()
+        if self.q.name != "table":  # what a network learner does not do (yet)
+            _check(not self.compile, "compile=true fuses the tabular step; q=mlp trains eagerly")
+            _check(self.runs == 1, f"runs={self.runs} with q={self.q.name} is not supported yet")
+            _check(
+                self.algo.name != "reference",
+                f"algo=reference is a fixed policy; it takes no q={self.q.name}",
+            )
+            beta = getattr(self.algo, "beta", None)
+            _check(
+                beta is None,
+                f"algo.beta={beta} (hysteresis) is a tabular step size; "
+                f"q={self.q.name} learns with q.lr",
+            )
 
 
 @dataclass

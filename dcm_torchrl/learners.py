@@ -234,15 +234,16 @@ class NeuralLearner(Learner):
         B, n = batch.get(self.loss_keys().observation).shape
         zeros = torch.zeros(B, n, device=batch.device)
         loss = torch.full((), float("nan"), device=batch.device)
-        if len(self.buffer) >= self.learning_starts:
+        if len(self.buffer) < self.learning_starts:
+            return {"dq": zeros, "share": zeros, "loss": loss}
+        with torch.enable_grad():  # the trainer's step runs under no_grad (the table needs none)
             for _ in range(self.updates_per_step):
                 loss = self.loss(self.buffer.sample())["loss_value"]
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
                 self.target_updater.step()
-            loss = loss.detach()
-        return {"dq": zeros, "share": zeros, "loss": loss}
+        return {"dq": zeros, "share": zeros, "loss": loss.detach()}
 
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         return self.update(t)

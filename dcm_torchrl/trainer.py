@@ -78,7 +78,7 @@ class Trainer:
             n_runs=R,
         )
         self.learner = build_learner(
-            cfg.algo, self.env, seed=[s + POLICY_SEED_OFFSET for s in self.run_seeds]
+            cfg.algo, self.env, seed=[s + POLICY_SEED_OFFSET for s in self.run_seeds], q=cfg.q
         )
         self.metrics = TrainingMetrics(
             cfg.num_envs * R,

@@ -60,7 +60,7 @@ def _expected(env: str, algo: str, *overrides: str) -> TrainConfig:
     root = OmegaConf.load(CONF / "config.yaml")
     del root["defaults"], root["hydra"]
     groups = {}
-    for group, name in (("env", env), ("algo", algo)):
+    for group, name in (("env", env), ("algo", algo), ("q", "table")):
         schema, layers = _group_file(group, name)
         groups[group] = OmegaConf.merge(cs.load(f"{group}/{schema}.yaml").node, *layers)
     optional = [CONF / "env_defaults" / f"{env}.yaml", CONF / "preset" / f"{env}_{algo}.yaml"]

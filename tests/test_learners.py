@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import torch
 from helpers import config
 from tensordict.nn import TensorDictSequential
@@ -173,3 +175,46 @@ def test_a_network_learns_to_capture_on_a_small_grid():
         after = captures()
         assert after > 100 and after > 5 * before, (correlation, before, after)
         assert bool(learner.finite_runs().all())
+
+
+def test_q_mlp_trains_through_the_trainer_for_every_algorithm_and_env():
+    """``python train.py q=mlp ...``: a network learner behind the same trainer (a few steps)."""
+    from dcm_torchrl.trainer import Trainer
+
+    for env in ("moving_target", "box_pushing"):
+        for algo in ("dcm", "iql", "vdn"):
+            overrides = [f"env={env}", f"algo={algo}", "q=mlp", "robots=2", "num_envs=4"]
+            if env == "box_pushing":
+                overrides.append("algo.beta=null")  # the tuned preset's hysteresis is tabular
+            cfg = config(
+                *overrides,
+                "total_steps=40",
+                "log_interval=20",
+                "eval_interval=40",
+                "eval_steps=20",
+                "q.learning_starts=32",
+                "q.batch_size=32",
+            )
+            trainer = Trainer(cfg)
+            summary = trainer.train()
+            assert isinstance(trainer.learner, NeuralLearner), (env, algo)
+            assert summary["completed"] and summary["diverged_at"] is None
+            assert "q_network" in trainer.learner.run_state()
+
+
+def test_q_mlp_refuses_what_it_does_not_do():
+    import pytest
+
+    for overrides, message in [
+        (["q=mlp", "q.lr=0"], "q.lr=0.0 is not allowed; it must be > 0"),
+        (["q=mlp", "q.tau=1.5"], "q.tau=1.5 is not allowed; it must be in (0, 1]"),
+        (["q=mlp", "q.batch_size=0"], "q.batch_size=0 is not allowed; it must be >= 1"),
+        (["q=mlp", "q.buffer_size=10", "q.batch_size=20"], "q.buffer_size=10 is not allowed"),
+        (["q=mlp", "q.activation=swish"], "q.activation='swish' is not allowed; choose one of"),
+        (["q=mlp", "compile=true"], "compile=true fuses the tabular step"),
+        (["q=mlp", "runs=2"], "runs=2 with q=mlp is not supported yet"),
+        (["q=mlp", "algo=hysteretic"], "algo.beta=0.1 (hysteresis) is a tabular step size"),
+        (["q=mlp", "algo=reference"], "algo=reference is a fixed policy"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            config(*overrides)
