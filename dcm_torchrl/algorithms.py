@@ -26,7 +26,10 @@ from dcm_torchrl.config import (
     DCMConfig,
     HystereticConfig,
     IQLConfig,
+    MLPQConfig,
+    NeuralQConfig,
     ReferenceConfig,
+    TableQConfig,
     TabularQConfig,
     VDNConfig,
 )
@@ -83,17 +86,8 @@ def _learner(
     (``loss_class``), how it learns (the exact step, or Adam on the loss), a policy."""
     policy = make_policy(cfg, seed, env.device)
     options = {"gamma": cfg.gamma, "waiting": cfg.waiting, "waiting_reward": cfg.waiting_reward}
-    if q is not None and q.name == "mlp":
-        network = OneHotMLP(
-            env.n_robots,
-            env.n_states,
-            env.n_actions,
-            depth=q.depth,
-            num_cells=q.num_cells,
-            activation=ACTIVATIONS[q.activation],
-            share_params=q.share_params,
-            device=env.device,
-        )
+    if q is not None and q.name != "table":
+        network = q_function(q.name).build(q, env)  # [*B, n] -> [*B, n, A]
         loss = loss_class(network, *loss_args, **options, delay_value=True, double_q=q.double_q)
         return NeuralLearner(
             network,
@@ -118,8 +112,57 @@ def _learner(
     return TabularLearner(q_table, loss, update, policy)
 
 
+# ---------------------------------------------------------------------------- Q functions
 #: ``q.activation`` -> module class.
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
+
+
+@dataclass(frozen=True)
+class QFunction:
+    """A ``q=<name>`` choice: its config dataclass (the Hydra schema ``q/<name>_schema``) and
+    ``build(q_config, env) -> nn.Module`` mapping local states ``[*B, n]`` to ``[*B, n, A]``
+    (None: the tables and their exact step)."""
+
+    config: type
+    build: Callable[[Any, MultiRobotGridEnv], nn.Module] | None
+
+
+def _one_hot_mlp(q: MLPQConfig, env: MultiRobotGridEnv) -> nn.Module:
+    return OneHotMLP(
+        env.n_robots,
+        env.n_states,
+        env.n_actions,
+        depth=q.depth,
+        num_cells=q.num_cells,
+        activation=ACTIVATIONS[q.activation],
+        share_params=q.share_params,
+        device=env.device,
+    )
+
+
+#: Registry: ``q=<name>`` -> :class:`QFunction`; add yours with :func:`register_q_function`.
+Q_FUNCTIONS: dict[str, QFunction] = {
+    "table": QFunction(TableQConfig, None),
+    "mlp": QFunction(MLPQConfig, _one_hot_mlp),
+}
+
+
+def register_q_function(name: str, config: type, build: Callable) -> None:
+    """Makes ``q=<name>`` a network learner: ``config`` extends ``NeuralQConfig`` (how it
+    learns) with the network's options, ``build(q_config, env)`` returns the network. The schema
+    is stored in Hydra's ConfigStore at once, as ``q/<name>_schema`` (docs/neural.md)."""
+    from hydra.core.config_store import ConfigStore
+
+    if not issubclass(config, NeuralQConfig):
+        raise TypeError(f"q={name}: {config.__name__} must extend NeuralQConfig")
+    Q_FUNCTIONS[name] = QFunction(config, build)
+    ConfigStore.instance().store(group="q", name=f"{name}_schema", node=config)
+
+
+def q_function(name: str) -> QFunction:
+    if name not in Q_FUNCTIONS:
+        raise ValueError(f"unknown q={name!r}; choose one of {sorted(Q_FUNCTIONS)}")
+    return Q_FUNCTIONS[name]
 
 
 def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:

@@ -25,8 +25,8 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from dcm_torchrl.algorithms import ALGORITHMS
-from dcm_torchrl.config import ENV_CONFIGS, Q_CONFIGS, AnalyzeConfig, TrainConfig
+from dcm_torchrl.algorithms import ALGORITHMS, Q_FUNCTIONS
+from dcm_torchrl.config import ENV_CONFIGS, AnalyzeConfig, TrainConfig
 
 #: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -46,8 +46,8 @@ def register_configs() -> None:
         cs.store(group="env", name=f"{name}_schema", node=node)
     for name, algorithm in ALGORITHMS.items():
         cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)
-    for name, node in Q_CONFIGS.items():
-        cs.store(group="q", name=f"{name}_schema", node=node)
+    for name, q in Q_FUNCTIONS.items():
+        cs.store(group="q", name=f"{name}_schema", node=q.config)
 
 
 @dataclass(frozen=True)

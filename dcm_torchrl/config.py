@@ -31,7 +31,7 @@ __all__ = [
     "HystereticConfig",
     "IQLConfig",
     "MLPQConfig",
-    "Q_CONFIGS",
+    "NeuralQConfig",
     "TableQConfig",
     "MovingTargetConfig",
     "ReferenceConfig",
@@ -169,15 +169,12 @@ ACTIVATIONS = ("relu", "tanh", "elu")
 
 
 @dataclass
-class MLPQConfig:
-    """A Q network (TorchRL MultiAgentMLP over the one-hot state) trained with Adam on the
-    algorithm's TD objective, bootstrapping on target parameters (docs/neural.md)."""
+class NeuralQConfig:
+    """What every network Q function shares: how it learns (Adam on the algorithm's TD
+    objective, a replay buffer, target parameters). A network of your own extends it with its
+    shape (docs/neural.md, "Adding a network")."""
 
-    name: str = "mlp"
-    depth: int = 2  # hidden layers
-    num_cells: int = 64  # units per hidden layer
-    activation: str = "relu"  # relu | tanh | elu
-    share_params: bool = True  # one network for all robots, or one each
+    name: str = MISSING
     lr: float = 1e-3  # Adam's learning rate, > 0
     batch_size: int = 256  # transitions per gradient step
     buffer_size: int = 100_000  # replay buffer capacity (transitions), >= batch_size
@@ -187,13 +184,13 @@ class MLPQConfig:
     double_q: bool = False  # the target evaluates the online network's greedy next action
 
     def __post_init__(self):
-        for key in ("depth", "learning_starts"):
-            value = getattr(self, key)
-            _check(value >= 0, f"q.{key}={value} is not allowed; it must be >= 0")
-        for key in ("num_cells", "batch_size", "updates_per_step"):
+        _check(
+            self.learning_starts >= 0,
+            f"q.learning_starts={self.learning_starts} is not allowed; it must be >= 0",
+        )
+        for key in ("batch_size", "updates_per_step"):
             value = getattr(self, key)
             _check(value >= 1, f"q.{key}={value} is not allowed; it must be >= 1")
-        _check_choice("q.activation", self.activation, ACTIVATIONS)
         _check(self.lr > 0, f"q.lr={self.lr} is not allowed; it must be > 0")
         _check(0.0 < self.tau <= 1.0, f"q.tau={self.tau} is not allowed; it must be in (0, 1]")
         _check(
@@ -203,8 +200,22 @@ class MLPQConfig:
         )
 
 
-#: Registry: Q-function config name -> schema.
-Q_CONFIGS: dict[str, type] = {"table": TableQConfig, "mlp": MLPQConfig}
+@dataclass
+class MLPQConfig(NeuralQConfig):
+    """A Q network (TorchRL MultiAgentMLP over the one-hot state) trained with Adam on the
+    algorithm's TD objective, bootstrapping on target parameters (docs/neural.md)."""
+
+    name: str = "mlp"
+    depth: int = 2  # hidden layers
+    num_cells: int = 64  # units per hidden layer
+    activation: str = "relu"  # relu | tanh | elu
+    share_params: bool = True  # one network for all robots, or one each
+
+    def __post_init__(self):
+        super().__post_init__()
+        _check(self.depth >= 0, f"q.depth={self.depth} is not allowed; it must be >= 0")
+        _check(self.num_cells >= 1, f"q.num_cells={self.num_cells} is not allowed; it must be >= 1")
+        _check_choice("q.activation", self.activation, ACTIVATIONS)
 
 
 # ---------------------------------------------------------------------------- the run

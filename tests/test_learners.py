@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import re
 
+import pytest
 import torch
 from helpers import config
 from tensordict.nn import TensorDictSequential
@@ -203,8 +205,6 @@ def test_q_mlp_trains_through_the_trainer_for_every_algorithm_and_env():
 
 
 def test_q_mlp_refuses_what_it_does_not_do():
-    import pytest
-
     for overrides, message in [
         (["q=mlp", "q.lr=0"], "q.lr=0.0 is not allowed; it must be > 0"),
         (["q=mlp", "q.tau=1.5"], "q.tau=1.5 is not allowed; it must be in (0, 1]"),
@@ -218,3 +218,63 @@ def test_q_mlp_refuses_what_it_does_not_do():
     ]:
         with pytest.raises(ValueError, match=re.escape(message)):
             config(*overrides)
+
+
+def test_a_network_of_your_own_trains_through_train_py(tmp_path, train_py):
+    """docs/neural.md, "Adding a network": docs/examples/dueling_network.py (one module, one
+    config dataclass, one registration) and its YAML, found through hydra.searchpath."""
+    import sys
+
+    from helpers import ROOT
+    from hydra.core.config_store import ConfigStore
+
+    from dcm_torchrl.algorithms import Q_FUNCTIONS
+    from dcm_torchrl.learners import NeuralLearner as Neural
+
+    examples = ROOT / "docs" / "examples"
+    sys.path.insert(0, str(examples))
+    try:
+        import dueling_network
+    finally:
+        sys.path.remove(str(examples))
+    try:
+        _train_with_the_example(tmp_path, train_py, examples, dueling_network, Neural)
+    finally:  # the registration is global: leave no q=dueling behind for other tests
+        Q_FUNCTIONS.pop("dueling", None)
+        ConfigStore.instance().repo["q"].pop("dueling_schema.yaml", None)
+        sys.modules.pop("dueling_network", None)
+
+
+def _train_with_the_example(tmp_path, train_py, examples, dueling_network, Neural):
+    train_py(
+        "q=dueling",
+        "q.hidden=16",
+        "robots=2",
+        "num_envs=4",
+        "total_steps=60",
+        "log_interval=30",
+        "eval_interval=60",
+        "eval_steps=20",
+        "q.learning_starts=32",
+        "q.batch_size=32",
+        "progress=false",
+        f"hydra.searchpath=[file://{examples / 'conf'}]",
+        f"hydra.run.dir={tmp_path}",
+    )
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] and summary["config"]["q"]["name"] == "dueling"
+    assert summary["config"]["q"]["hidden"] == 16
+    state = torch.load(tmp_path / "qtable.pt")["q_network"]
+    assert set(state) == {
+        f"{m}.{p}" for m in ("body.0", "value", "advantage") for p in ("weight", "bias")
+    }
+    assert state["body.0.weight"].shape == (16, 362)  # one-hot of the relative states
+    built = build_learner(
+        config("robots=2").algo,
+        make_env(config().env, n_robots=2, num_envs=2),
+        seed=0,
+        q=dueling_network.DuelingQConfig(hidden=8),
+    )
+    assert isinstance(built, Neural) and isinstance(built.q_network, dueling_network.DuelingOneHot)
+    with pytest.raises(ValueError, match=r"q.hidden=0 is not allowed"):
+        dueling_network.DuelingQConfig(hidden=0)
