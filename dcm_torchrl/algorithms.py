@@ -27,7 +27,6 @@ from dcm_torchrl.config import (
     HystereticConfig,
     IQLConfig,
     MLPQConfig,
-    NeuralQConfig,
     ReferenceConfig,
     TableQConfig,
     TabularQConfig,
@@ -86,8 +85,9 @@ def _learner(
     (``loss_class``), how it learns (the exact step, or Adam on the loss), a policy."""
     policy = make_policy(cfg, seed, env.device)
     options = {"gamma": cfg.gamma, "waiting": cfg.waiting, "waiting_reward": cfg.waiting_reward}
-    if q is not None and q.name != "table":
-        network = q_function(q.name).build(q, env)  # [*B, n] -> [*B, n, A]
+    build_network = None if q is None else q_function(q.name).build  # None: the tables
+    if build_network is not None:
+        network = build_network(q, env)  # [*B, n] -> [*B, n, A]
         loss = loss_class(network, *loss_args, **options, delay_value=True, double_q=q.double_q)
         return NeuralLearner(
             network,
@@ -140,23 +140,12 @@ def _one_hot_mlp(q: MLPQConfig, env: MultiRobotGridEnv) -> nn.Module:
     )
 
 
-#: Registry: ``q=<name>`` -> :class:`QFunction`; add yours with :func:`register_q_function`.
+#: Registry: ``q=<name>`` -> :class:`QFunction`; add yours with
+#: :func:`dcm_torchrl.compose.register_q_function`.
 Q_FUNCTIONS: dict[str, QFunction] = {
     "table": QFunction(TableQConfig, None),
     "mlp": QFunction(MLPQConfig, _one_hot_mlp),
 }
-
-
-def register_q_function(name: str, config: type, build: Callable) -> None:
-    """Makes ``q=<name>`` a network learner: ``config`` extends ``NeuralQConfig`` (how it
-    learns) with the network's options, ``build(q_config, env)`` returns the network. The schema
-    is stored in Hydra's ConfigStore at once, as ``q/<name>_schema`` (docs/neural.md)."""
-    from hydra.core.config_store import ConfigStore
-
-    if not issubclass(config, NeuralQConfig):
-        raise TypeError(f"q={name}: {config.__name__} must extend NeuralQConfig")
-    Q_FUNCTIONS[name] = QFunction(config, build)
-    ConfigStore.instance().store(group="q", name=f"{name}_schema", node=config)
 
 
 def q_function(name: str) -> QFunction:

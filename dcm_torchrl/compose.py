@@ -25,8 +25,8 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
-from dcm_torchrl.algorithms import ALGORITHMS, Q_FUNCTIONS
-from dcm_torchrl.config import ENV_CONFIGS, AnalyzeConfig, TrainConfig
+from dcm_torchrl.algorithms import ALGORITHMS, Q_FUNCTIONS, QFunction
+from dcm_torchrl.config import ENV_CONFIGS, AnalyzeConfig, NeuralQConfig, TrainConfig
 
 #: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -48,6 +48,16 @@ def register_configs() -> None:
         cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)
     for name, q in Q_FUNCTIONS.items():
         cs.store(group="q", name=f"{name}_schema", node=q.config)
+
+
+def register_q_function(name: str, config: type, build) -> None:
+    """Makes ``q=<name>`` a network learner: ``config`` extends ``NeuralQConfig`` (how it
+    learns) with the network's options, ``build(q_config, env)`` returns the network
+    ``[*B, n] -> [*B, n, A]``. Its schema ``q/<name>_schema`` is stored at once (docs/neural.md)."""
+    if not issubclass(config, NeuralQConfig):
+        raise TypeError(f"q={name}: {config.__name__} must extend NeuralQConfig")
+    Q_FUNCTIONS[name] = QFunction(config, build)
+    register_configs()
 
 
 @dataclass(frozen=True)

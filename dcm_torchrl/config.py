@@ -16,6 +16,7 @@ from typing import Any
 from omegaconf import MISSING
 
 from dcm_torchrl.checks import check as _check
+from dcm_torchrl.checks import check_at_least as _check_at_least
 from dcm_torchrl.checks import check_choice as _check_choice
 from dcm_torchrl.envs import ENVS, BoxPushingConfig, MovingTargetConfig
 from dcm_torchrl.objectives.common import WAITING_MODES
@@ -79,10 +80,7 @@ class TabularQConfig:
                 value is None or 0.0 <= value <= 1.0,
                 f"algo.{key}={value} is not allowed; it must be in [0, 1]",
             )
-        _check(
-            self.anneal_steps >= 0,
-            f"algo.anneal_steps={self.anneal_steps} is not allowed; it must be >= 0",
-        )
+        _check_at_least("algo.anneal_steps", self.anneal_steps, 0)
         _check_choice("algo.waiting", self.waiting, WAITING_MODES)
         _check(
             self.beta is None or 0.0 < self.beta <= 1.0,
@@ -101,7 +99,7 @@ class DCMConfig(TabularQConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        _check(self.radius >= 0, f"algo.radius={self.radius} is not allowed; it must be >= 0")
+        _check_at_least("algo.radius", self.radius, 0)
         _check_choice("algo.correlation", self.correlation, CORRELATIONS)
         _check(
             0.0 <= self.self_weight <= 1.0,
@@ -184,13 +182,10 @@ class NeuralQConfig:
     double_q: bool = False  # the target evaluates the online network's greedy next action
 
     def __post_init__(self):
-        _check(
-            self.learning_starts >= 0,
-            f"q.learning_starts={self.learning_starts} is not allowed; it must be >= 0",
-        )
+        _check_at_least("q.learning_starts", self.learning_starts, 0)
         for key in ("batch_size", "updates_per_step"):
             value = getattr(self, key)
-            _check(value >= 1, f"q.{key}={value} is not allowed; it must be >= 1")
+            _check_at_least(f"q.{key}", value, 1)
         _check(self.lr > 0, f"q.lr={self.lr} is not allowed; it must be > 0")
         _check(0.0 < self.tau <= 1.0, f"q.tau={self.tau} is not allowed; it must be in (0, 1]")
         _check(
@@ -213,8 +208,8 @@ class MLPQConfig(NeuralQConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        _check(self.depth >= 0, f"q.depth={self.depth} is not allowed; it must be >= 0")
-        _check(self.num_cells >= 1, f"q.num_cells={self.num_cells} is not allowed; it must be >= 1")
+        _check_at_least("q.depth", self.depth, 0)
+        _check_at_least("q.num_cells", self.num_cells, 1)
         _check_choice("q.activation", self.activation, ACTIVATIONS)
 
 
@@ -247,26 +242,21 @@ class TrainConfig:
         return run_seeds(self.seed, self.runs)
 
     def __post_init__(self):
-        _check(self.robots >= 1, f"robots={self.robots} is not allowed; it must be >= 1")
-        _check(self.num_envs >= 1, f"num_envs={self.num_envs} is not allowed; it must be >= 1")
-        _check(self.runs >= 1, f"runs={self.runs} is not allowed; it must be >= 1")
+        for key in ("robots", "num_envs", "runs", "total_steps", "log_interval"):
+            _check_at_least(key, getattr(self, key), 1)
         _check_choice("log_runs", self.log_runs, ("separate", "aggregate"))
-        _check(
-            self.total_steps >= 1, f"total_steps={self.total_steps} is not allowed; it must be >= 1"
-        )
-        _check(
-            self.log_interval >= 1,
-            f"log_interval={self.log_interval} is not allowed; it must be >= 1",
-        )
         _check_choice("exists", self.exists, ("overwrite", "error"))
         for key in ("eval_interval", "eval_steps", "eval_envs"):
             value = getattr(self, key)
             minimum = 0 if key == "eval_interval" else 1
-            _check(value >= minimum, f"{key}={value} is not allowed; it must be >= {minimum}")
+            _check_at_least(key, value, minimum)
         if self.q == MISSING:  # built in Python rather than composed: the tables
             self.q = TableQConfig()
-        if self.q.name != "table":  # what a network learner does not do (yet)
-            _check(not self.compile, "compile=true fuses the tabular step; q=mlp trains eagerly")
+        if isinstance(self.q, NeuralQConfig):  # what a network learner does not do (yet)
+            _check(
+                not self.compile,
+                f"compile=true fuses the tabular step; q={self.q.name} trains eagerly",
+            )
             _check(self.runs == 1, f"runs={self.runs} with q={self.q.name} is not supported yet")
             _check(
                 self.algo.name != "reference",
@@ -297,7 +287,7 @@ class AnalyzeConfig:
     def __post_init__(self):
         for key, low in (("robots", 1), ("samples", 1), ("grid_size", 1), ("empirical_steps", 0)):
             value = getattr(self, key)
-            _check(value >= low, f"{key}={value} is not allowed; it must be >= {low}")
+            _check_at_least(key, value, low)
 
 
 #: Registry: env config name -> schema (each environment class names its own config).

@@ -3,9 +3,10 @@
 The trainer, the metrics and the evaluation use a learner through these methods and nothing
 else: the exploration :attr:`~Learner.policy`, :meth:`~Learner.action_values` for observations,
 :meth:`~Learner.update` on a batch of transitions (a TensorDict with the loss module's keys, as
-the env writes them and a TorchRL collector or replay buffer returns them, or the env's lean
-:class:`~dcm_torchrl.transition.Transition`), :meth:`~Learner.finite_runs` for the divergence
-check and :meth:`~Learner.run_state` for what a run directory keeps. A learner is an
+the env writes them and a TorchRL collector or replay buffer returns them) or
+:meth:`~Learner.step` on the env's lean :class:`~dcm_torchrl.transition.Transition` (what the
+trainer passes, every step, without building a TensorDict), :meth:`~Learner.finite_runs` for the
+divergence check and :meth:`~Learner.run_state` for what a run directory keeps. A learner is an
 ``nn.Module``, so its ``state_dict`` holds everything it learnt.
 
 :class:`TabularLearner` is the exact batched tabular step of the paper (eq. 2, see
@@ -163,7 +164,7 @@ class TabularLearner(Learner):
 
     def run_state(self, run: int | None = None) -> dict:
         """A ``QTable`` state dict: ``[n, S, A]`` for one run, ``[R, n, S, A]`` for all."""
-        if self.q_table.n_runs == 1 and self.q_table.table.dim() == 3:
+        if self.q_table.table.dim() == 3:  # one shared learner
             return self.q_table.state_dict()
         tables = self.q_table.run_tables()
         return {"table": (tables if run is None else tables[run]).detach().clone()}

@@ -146,7 +146,7 @@ class Trainer:
         q = self.learner.action_values(observation)  # [B, n, A]
         action = self.learner.policy.sample(q)  # [B, n]
         t = self.env.step_tensors(action)
-        stats = self.learner.update(t)  # dq, share [B, n]
+        stats = self.learner.step(t)  # dq, share [B, n]: the lean path of update
         self.metrics.record(t, stats, self.env.phase_of(t.observation))
         self.env.reset_finished(t.terminated | t.truncated)
         return t

@@ -32,16 +32,35 @@ import dataclasses
 from typing import Any, ClassVar
 
 import torch
+from omegaconf import MISSING
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from dcm_torchrl.checks import check_at_least
 from dcm_torchrl.compiled import host_read_is_free
 from dcm_torchrl.envs import grid
 from dcm_torchrl.rng import CounterRNG, env_keys, run_seeds
 from dcm_torchrl.transition import Transition
 
 State = dict[str, torch.Tensor]
+
+
+@dataclasses.dataclass
+class GridTaskConfig:
+    """What every task's config shares: the episode length and the two rewards of a move.
+
+    Each task extends it (``MovingTargetConfig``, ``BoxPushingConfig``) and is its env's
+    :attr:`MultiRobotGridEnv.Config`.
+    """
+
+    name: str = MISSING
+    max_steps: int = 500  # truncate an episode after this many steps
+    step_reward: float = -1.0  # reward of an ordinary move
+    bump_reward: float = -90.0  # reward of a move into a wall or off the grid (the robot stays)
+
+    def __post_init__(self):
+        check_at_least("env.max_steps", self.max_steps, 1)
 
 
 def _where_env(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

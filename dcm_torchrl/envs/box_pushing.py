@@ -7,9 +7,8 @@ from dataclasses import dataclass
 import torch
 from torchrl.data import Bounded
 
-from dcm_torchrl.checks import check
 from dcm_torchrl.envs import grid
-from dcm_torchrl.envs.base import MultiRobotGridEnv, State
+from dcm_torchrl.envs.base import GridTaskConfig, MultiRobotGridEnv, State
 from dcm_torchrl.envs.layout import box_candidates, parse_layout
 
 #: The default map: 10 x 10, 14 interior walls, everything reachable.
@@ -28,14 +27,15 @@ S.........
 
 
 @dataclass
-class BoxPushingConfig:
-    """The task's options (``conf/env/box_pushing.yaml``); :class:`BoxPushingEnv` takes them."""
+class BoxPushingConfig(GridTaskConfig):
+    """The task's options (``conf/env/box_pushing.yaml``); :class:`BoxPushingEnv` takes them.
+
+    ``step_reward`` is also the reward of a successful push; ``bump_reward`` applies while
+    searching.
+    """
 
     name: str = "box_pushing"
     layout: str = DEFAULT_LAYOUT  # ASCII map: '#' wall, 'S' start, 'E' exit, '.' free
-    max_steps: int = 500  # truncate an episode after this many steps
-    step_reward: float = -1.0  # ordinary move, and a successful push
-    bump_reward: float = -90.0  # search: a move into a wall or off the grid (the robot stays)
     find_reward: float = 180.0  # search: entering the box's cell
     disagree_reward: float = -90.0  # push: the robots chose different directions
     blocked_reward: float = -90.0  # push: all agreed, but a wall or the edge blocks the box
@@ -43,9 +43,7 @@ class BoxPushingConfig:
     redraw_box: bool = False  # True: a new box cell every episode (else one per run)
 
     def __post_init__(self):
-        check(
-            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
-        )
+        super().__post_init__()
         try:
             box_candidates(parse_layout(self.layout))
         except ValueError as err:

@@ -7,33 +7,26 @@ from dataclasses import dataclass
 import torch
 from torchrl.data import Bounded
 
-from dcm_torchrl.checks import check, check_choice
+from dcm_torchrl.checks import check_at_least, check_choice
 from dcm_torchrl.envs import grid
-from dcm_torchrl.envs.base import MultiRobotGridEnv, State
+from dcm_torchrl.envs.base import GridTaskConfig, MultiRobotGridEnv, State
 
 OBSERVATIONS = ("relative", "absolute")
 
 
 @dataclass
-class MovingTargetConfig:
+class MovingTargetConfig(GridTaskConfig):
     """The task's options (``conf/env/moving_target.yaml``); :class:`MovingTargetEnv` takes them."""
 
     name: str = "moving_target"
     grid_size: int = 10  # side of the square grid
-    max_steps: int = 500  # truncate an episode after this many steps
     observation: str = "relative"  # "relative": target offset (361 states); "absolute": both cells
-    step_reward: float = -1.0  # reward of an ordinary move
-    bump_reward: float = -90.0  # reward of a move off the grid (the robot stays)
     grab_reward: float = 180.0  # bonus for grabbing the target
     target_moves: bool = True  # False: the target never moves (a sanity-check variant)
 
     def __post_init__(self):
-        check(
-            self.grid_size >= 2, f"env.grid_size={self.grid_size} is not allowed; it must be >= 2"
-        )
-        check(
-            self.max_steps >= 1, f"env.max_steps={self.max_steps} is not allowed; it must be >= 1"
-        )
+        super().__post_init__()
+        check_at_least("env.grid_size", self.grid_size, 2)
         check_choice("env.observation", self.observation, OBSERVATIONS)
 
 

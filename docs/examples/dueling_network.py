@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from dcm_torchrl.algorithms import register_q_function
 from dcm_torchrl.checks import check
+from dcm_torchrl.compose import register_q_function
 from dcm_torchrl.config import NeuralQConfig
 
 
