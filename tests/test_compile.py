@@ -20,9 +20,7 @@ from dcm_torchrl.trainer import Trainer
 @pytest.mark.parametrize(
     "overrides",
     [
-        # bench.py --compile's configuration (tests/test_bench.py), so that inductor's graph
-        # cache compiles it once for both
-        ["env=moving_target", "robots=2", "num_envs=4", "algo=dcm"],
+        ["env=moving_target", "robots=3", "num_envs=8", "runs=2", "algo=dcm"],
         [
             "env=box_pushing",
             "robots=2",
