@@ -118,10 +118,8 @@ class MultiRobotGridEnv(EnvBase):
         seed: int | None = None,
         n_runs: int = 1,
     ):
-        if n_robots < 1:
-            raise ValueError(f"n_robots must be >= 1, got {n_robots}")
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        # n_robots, num_envs >= 1 are TrainConfig's rules (robots, num_envs); how the batch
+        # splits into runs is the env's own.
         if n_runs < 1 or num_envs % n_runs:
             raise ValueError(f"num_envs={num_envs} must be a multiple of n_runs={n_runs} >= 1")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))

@@ -216,9 +216,7 @@ class BoltzmannPolicy(_ActionSelector):
     """
 
     def __init__(self, temperature: float = 1.0, schedule: Schedule | None = None, **kwargs):
-        if not temperature > 0:
-            raise ValueError(f"temperature must be > 0, got {temperature}")
-        super().__init__(temperature, schedule, **kwargs)
+        super().__init__(temperature, schedule, **kwargs)  # T > 0: checked by the algo config
 
     temperature = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
@@ -230,9 +228,7 @@ class EpsilonGreedyPolicy(_ActionSelector):
     """Greedy with probability ``1 - epsilon``, uniform otherwise."""
 
     def __init__(self, epsilon: float = 0.1, schedule: Schedule | None = None, **kwargs):
-        if not 0.0 <= epsilon <= 1.0:
-            raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
-        super().__init__(epsilon, schedule, **kwargs)
+        super().__init__(epsilon, schedule, **kwargs)  # in [0, 1]: checked by the algo config
 
     epsilon = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
