@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from dcm_torchrl.checks import check
 from dcm_torchrl.config import (
     DCMConfig,
     HystereticConfig,
@@ -34,7 +35,15 @@ from dcm_torchrl.config import (
 )
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.learners import Learner, NeuralLearner, NoUpdate, TabularLearner
-from dcm_torchrl.modules import BoltzmannPolicy, EpsilonGreedyPolicy, OneHotMLP, QTable, Schedule
+from dcm_torchrl.modules import (
+    BoltzmannPolicy,
+    EpsilonGreedyPolicy,
+    OneHotMLP,
+    QTable,
+    RobotMLP,
+    RunStack,
+    Schedule,
+)
 from dcm_torchrl.objectives import (
     DCMLoss,
     MultiRobotTDLoss,
@@ -87,12 +96,18 @@ def _learner(
     options = {"gamma": cfg.gamma, "waiting": cfg.waiting, "waiting_reward": cfg.waiting_reward}
     build_network = None if q is None else q_function(q.name).build  # None: the tables
     if build_network is not None:
-        network = build_network(q, env)  # [*B, n] -> [*B, n, A]
+        seeds = _seeds(seed)
+        # Each run's network is initialised from its own seed: the same weights alone or in a
+        # batch of runs.
+        networks = [_seeded(lambda: build_network(q, env), s, env.device) for s in seeds]
+        network = _checked_network(networks[0], q, env)  # -> [*B, n, A]
+        network = network if len(seeds) == 1 else RunStack(networks)
         loss = loss_class(network, *loss_args, **options, delay_value=True, double_q=q.double_q)
         return NeuralLearner(
             network,
             loss,
             policy,
+            seeds=seeds,
             lr=q.lr,
             batch_size=q.batch_size,
             buffer_size=q.buffer_size,
@@ -101,6 +116,11 @@ def _learner(
             tau=q.tau,
             device=env.device,
         )
+    check(
+        env.encoding == "index",
+        f"env.encoding={env.encoding} is not allowed with q=table: a table looks up the state "
+        "index (env.encoding=index); features need a network (q=mlp)",
+    )
     q_table = _table(env, init=cfg.init_q, dtype=dtype)
     loss = loss_class(q_table, *loss_args, **options)
     update = TabularQUpdate(
@@ -127,10 +147,36 @@ class QFunction:
     build: Callable[[Any, MultiRobotGridEnv], nn.Module] | None
 
 
-def _one_hot_mlp(q: MLPQConfig, env: MultiRobotGridEnv) -> nn.Module:
-    return OneHotMLP(
+def _seeded(build: Callable[[], nn.Module], seed: int, device) -> nn.Module:
+    """``build()`` with torch's generators seeded by ``seed`` (and left as they were)."""
+    devices = [device] if torch.device(device).type == "cuda" else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        return build()
+
+
+def _checked_network(network: nn.Module, q, env: MultiRobotGridEnv) -> nn.Module:
+    """``network``, once a probe observation shows it maps ``[*B, n, ...]`` to ``[*B, n, A]``."""
+    probe = env.full_observation_spec["agents", "observation"].zero()[:2]  # [2, n, ...]
+    with torch.no_grad():
+        out = network(probe)
+    expected = (2, env.n_robots, env.n_actions)
+    check(
+        isinstance(out, torch.Tensor) and tuple(out.shape) == expected,
+        f"q={q.name}: the network maps observations {tuple(probe.shape)} "
+        f"(env.encoding={env.encoding}) to "
+        f"{tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__}; "
+        f"it must give [*B, n, A] = {list(expected)}",
+    )
+    return network
+
+
+def _mlp(q: MLPQConfig, env: MultiRobotGridEnv) -> nn.Module:
+    """Over the features (``env.encoding=features``) or the one-hot state index."""
+    features = env.encoding == "features"
+    return (RobotMLP if features else OneHotMLP)(
         env.n_robots,
-        env.n_states,
+        env.n_features if features else env.n_states,
         env.n_actions,
         depth=q.depth,
         num_cells=q.num_cells,
@@ -144,7 +190,7 @@ def _one_hot_mlp(q: MLPQConfig, env: MultiRobotGridEnv) -> nn.Module:
 #: :func:`dcm_torchrl.compose.register_q_function`.
 Q_FUNCTIONS: dict[str, QFunction] = {
     "table": QFunction(TableQConfig, None),
-    "mlp": QFunction(MLPQConfig, _one_hot_mlp),
+    "mlp": QFunction(MLPQConfig, _mlp),
 }
 
 

@@ -10,8 +10,9 @@ place that says what is allowed: the losses, updates and analysis take their val
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from omegaconf import MISSING
 
@@ -159,6 +160,9 @@ class ReferenceConfig:
 class TableQConfig:
     """Per-robot Q tables updated by the exact tabular step (the paper's learner)."""
 
+    #: The observation encodings (``env.encoding``) it takes; the first is its default.
+    ENCODINGS: ClassVar[tuple[str, ...]] = ("index",)
+
     name: str = "table"
 
 
@@ -171,6 +175,9 @@ class NeuralQConfig:
     """What every network Q function shares: how it learns (Adam on the algorithm's TD
     objective, a replay buffer, target parameters). A network of your own extends it with its
     shape (docs/neural.md, "Adding a network")."""
+
+    #: The observation encodings (``env.encoding``) the network takes; the first is its default.
+    ENCODINGS: ClassVar[tuple[str, ...]] = ("features",)
 
     name: str = MISSING
     lr: float = 1e-3  # Adam's learning rate, > 0
@@ -197,8 +204,11 @@ class NeuralQConfig:
 
 @dataclass
 class MLPQConfig(NeuralQConfig):
-    """A Q network (TorchRL MultiAgentMLP over the one-hot state) trained with Adam on the
-    algorithm's TD objective, bootstrapping on target parameters (docs/neural.md)."""
+    """A Q network per robot (TorchRL MultiAgentMLP) over the env's features, or over the
+    one-hot state index with ``env.encoding=index``, trained with Adam on the algorithm's TD
+    objective, bootstrapping on target parameters (docs/neural.md)."""
+
+    ENCODINGS: ClassVar[tuple[str, ...]] = ("features", "index")
 
     name: str = "mlp"
     depth: int = 2  # hidden layers
@@ -252,12 +262,20 @@ class TrainConfig:
             _check_at_least(key, value, minimum)
         if self.q == MISSING:  # built in Python rather than composed: the tables
             self.q = TableQConfig()
+        encodings = type(self.q).ENCODINGS
+        if self.env is not MISSING and self.env.encoding is None:  # what the Q function takes
+            self.env = dataclasses.replace(self.env, encoding=encodings[0])
+        if self.env is not MISSING:
+            _check(
+                self.env.encoding in encodings,
+                f"env.encoding={self.env.encoding} is not allowed with q={self.q.name}: it "
+                f"takes {' or '.join(encodings)}",
+            )
         if isinstance(self.q, NeuralQConfig):  # what a network learner does not do (yet)
             _check(
                 not self.compile,
                 f"compile=true fuses the tabular step; q={self.q.name} trains eagerly",
             )
-            _check(self.runs == 1, f"runs={self.runs} with q={self.q.name} is not supported yet")
             _check(
                 self.algo.name != "reference",
                 f"algo=reference is a fixed policy; it takes no q={self.q.name}",

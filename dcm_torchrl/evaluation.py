@@ -32,10 +32,12 @@ class GreedyEvaluator:
         self.rng = CounterRNG(env_keys(seeds, env.envs_per_run, device=env.device))
 
     @torch.no_grad()
-    def evaluate(self, q_values, steps: int) -> list[dict[str, float]]:
+    def evaluate(self, q_values, steps: int, *, on_state_index: bool = False) -> list[dict]:
         """Results per run of the env (one dict for a single-run env, in a list).
 
-        ``q_values``: a callable ``[B, n] states -> [B, n, A]`` (a QTable, or a fixed table).
+        ``q_values``: a callable ``observations -> [B, n, A]`` (a learner's action values, a
+        QTable); ``on_state_index=True`` feeds it the state index whatever the env's encoding
+        (a fixed table such as the reference policy's).
         """
         env = self.env
         env.reset()
@@ -43,7 +45,7 @@ class GreedyEvaluator:
         # per env: successes, truncations, length sum of successes
         sums = torch.zeros(env.num_envs, 3, device=env.device)  # [B, 3]
         for _ in range(steps):
-            observation, _ = env.observation()
+            observation = env.state_index() if on_state_index else env.observation()[0]
             t = env.step_tensors(greedy_random_ties(q_values(observation), self.rng))
             self.rng.advance()
             length += 1

@@ -20,17 +20,19 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.objectives import SoftUpdate
 
 from dcm_torchrl.modules import QTable
 from dcm_torchrl.modules.exploration import _ActionSelector
 from dcm_torchrl.objectives import MultiRobotTDLoss, TabularQUpdate
+from dcm_torchrl.rng import CounterRNG, env_keys
 from dcm_torchrl.transition import Transition
 
 
 def tensordict_from_transition(t: Transition, keys) -> TensorDict:
     """The lean :class:`Transition` in TorchRL's layout, under a loss module's keys ``[B]``."""
-    B, n = t.observation.shape
+    B = t.observation.shape[0]
     td = TensorDict(
         {
             keys.observation: t.observation,
@@ -170,22 +172,72 @@ class TabularLearner(Learner):
         return {"table": (tables if run is None else tables[run]).detach().clone()}
 
 
+class RunSampler(Sampler):
+    """Uniform replay indices for each of ``R`` runs, from counter-based streams.
+
+    Why not TorchRL's ``RandomSampler``: it draws from torch's global generator, so a run's
+    minibatches would depend on what else runs in the process. Here run ``r``'s indices come
+    from a stream keyed by its seed (:mod:`dcm_torchrl.rng`), the same wherever the run sits in
+    a batch of runs, and the sampler's state (the clock) is saved with the learner. For
+    ``R > 1`` the storage holds ``[capacity, R]`` (row ``t E + e``: environment ``e`` of every
+    run at step ``t``) and a sample is ``[R, batch]``, each row from its own run.
+    """
+
+    STREAM = 7001
+
+    def __init__(self, seeds: list[int], device: torch.device | str = "cpu"):
+        super().__init__()
+        self.n_runs = len(seeds)
+        self.rng = CounterRNG(env_keys(seeds, 1, device=device))  # one stream per run
+
+    def sample(self, storage, batch_size: int):
+        rows = self.rng.randint(len(storage), (batch_size,), self.STREAM)  # [R, batch]
+        self.rng.advance()
+        if self.n_runs == 1:
+            return rows[0], {}
+        runs = torch.arange(self.n_runs, device=rows.device).unsqueeze(-1).expand_as(rows)
+        return (rows, runs), {}
+
+    def state_dict(self) -> dict:
+        return {"rng": self.rng.get_state()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.rng.set_state(state_dict["rng"])
+
+    def _empty(self):
+        pass
+
+    def dumps(self, path):
+        torch.save(self.state_dict(), f"{path}/run_sampler.pt")
+
+    def loads(self, path):
+        self.load_state_dict(torch.load(f"{path}/run_sampler.pt"))
+
+
 class NeuralLearner(Learner):
     """A Q network trained by gradient descent on the same TD objective as the table.
 
     The loss module (built with ``delay_value=True``) bootstraps on TorchRL target parameters,
     ``y_i = R_i + gamma sum_j f(i, j) max_a Q'_j(s'_j, a)``; :meth:`update` stores the batch in a
-    replay buffer on the device and, once it holds ``learning_starts`` transitions, takes
-    ``updates_per_step`` Adam steps on sampled minibatches, each followed by a ``SoftUpdate`` of
-    the target parameters.
+    replay buffer on the device and, once it holds ``learning_starts`` transitions (per run),
+    takes ``updates_per_step`` Adam steps on sampled minibatches, each followed by a
+    ``SoftUpdate`` of the target parameters.
+
+    **Runs.** With ``seeds`` of ``R > 1`` runs the network is a
+    :class:`~dcm_torchrl.modules.RunStack` of R networks and the env batch is run-major
+    (``[R E]``, as the env lays it out). One buffer row holds the R runs' transitions, each run
+    samples its own rows (:class:`RunSampler`), the loss is reduced per run and summed, and
+    Adam and the soft update are element-wise: R independent learners in one set of tensor
+    operations.
 
     Args:
-        q_network: ``[*B, n] -> [*B, n, A]`` (e.g. :class:`~dcm_torchrl.modules.OneHotMLP`),
-            the loss module's ``q_network``.
+        q_network: ``[*B, n, ...] -> [*B, n, A]`` (e.g. :class:`~dcm_torchrl.modules.RobotMLP`),
+            or a ``RunStack`` of R of them, the loss module's ``q_network``.
         loss: a :class:`~dcm_torchrl.objectives.MultiRobotTDLoss` with ``delay_value=True``.
         policy: the exploration policy.
+        seeds: the run seeds (one per run); they key the replay sampling.
         lr, batch_size, buffer_size, learning_starts, updates_per_step, tau: as named; they come
-            validated from the learner's config.
+            validated from the learner's config (sizes count transitions per run).
     """
 
     def __init__(
@@ -194,6 +246,7 @@ class NeuralLearner(Learner):
         loss: MultiRobotTDLoss,
         policy: _ActionSelector,
         *,
+        seeds: list[int] = (0,),
         lr: float = 1e-3,
         batch_size: int = 256,
         buffer_size: int = 100_000,
@@ -205,20 +258,31 @@ class NeuralLearner(Learner):
         super().__init__()
         if not loss.delay_value:
             raise ValueError("NeuralLearner needs a loss built with delay_value=True")
+        self.n_runs = len(seeds)
+        if self.n_runs > 1 and getattr(q_network, "n_runs", None) != self.n_runs:
+            raise ValueError(f"{self.n_runs} runs need a RunStack of {self.n_runs} networks")
         self.q_network = q_network
         self.loss = loss
         self.policy = policy
         self.optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
         self.target_updater = SoftUpdate(loss, tau=tau)
+        self.sampler = RunSampler(list(seeds), device=device)
         self.buffer = TensorDictReplayBuffer(
-            storage=LazyTensorStorage(buffer_size, device=device), batch_size=batch_size
+            storage=LazyTensorStorage(buffer_size, device=device),
+            sampler=self.sampler,
+            batch_size=batch_size,
         )
         self.learning_starts = max(int(learning_starts), int(batch_size))
         self.updates_per_step = int(updates_per_step)
 
+    def _by_run(self, x: torch.Tensor) -> torch.Tensor:
+        """``[R E, ...]`` -> ``[R, E, ...]`` (a no-op for one run)."""
+        return x if self.n_runs == 1 else x.view(self.n_runs, -1, *x.shape[1:])
+
     def action_values(self, observation: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            return self.q_network(observation)  # [B, n, A]
+            q = self.q_network(self._by_run(observation))  # [*R, E, n, A]
+        return q if self.n_runs == 1 else q.flatten(0, 1)  # [B, n, A]
 
     def loss_keys(self):
         return self.loss.tensor_keys
@@ -231,15 +295,18 @@ class NeuralLearner(Learner):
         """
         if isinstance(batch, Transition):
             batch = tensordict_from_transition(batch, self.loss_keys())
-        self.buffer.extend(batch.exclude("collector", "_reset"))
-        B, n = batch.get(self.loss_keys().observation).shape
+        batch = batch.exclude("collector", "_reset")
+        B, n = batch.get(self.loss_keys().waiting).shape
+        if self.n_runs > 1:  # [R E] -> one row per environment index, holding the R runs
+            batch = batch.reshape(self.n_runs, -1).transpose(0, 1).contiguous()  # [E, R]
+        self.buffer.extend(batch)
         zeros = torch.zeros(B, n, device=batch.device)
         loss = torch.full((), float("nan"), device=batch.device)
         if len(self.buffer) < self.learning_starts:
             return {"dq": zeros, "share": zeros, "loss": loss}
         with torch.enable_grad():  # the trainer's step runs under no_grad (the table needs none)
             for _ in range(self.updates_per_step):
-                loss = self.loss(self.buffer.sample())["loss_value"]
+                loss = self.loss(self.buffer.sample())["loss_value"]  # summed over runs
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
@@ -250,8 +317,14 @@ class NeuralLearner(Learner):
         return self.update(t)
 
     def finite_runs(self) -> torch.Tensor:
-        finite = torch.stack([p.detach().isfinite().all() for p in self.loss.parameters()])
-        return finite.all().reshape(1)  # [1]: one run
+        R = self.n_runs
+        finite = [p.detach().reshape(R, -1).isfinite().all(-1) for p in self.loss.parameters()]
+        return torch.stack(finite).all(0)  # [R]
 
     def run_state(self, run: int | None = None) -> dict:
-        return {"q_network": self.q_network.state_dict()}
+        """The network's ``state_dict`` (run ``run``'s, under the single network's names)."""
+        if self.n_runs == 1:
+            return {"q_network": self.q_network.state_dict()}
+        if run is None:
+            return {"q_network": self.q_network.state_dict()}  # stacked: [R, ...] each
+        return {"q_network": self.q_network.run_state_dict(run)}

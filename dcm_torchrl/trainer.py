@@ -223,7 +223,9 @@ class Trainer:
             env, R = self.env, self.n_runs
             out: list[dict[str, float]] = [{} for _ in range(R)]
             if hasattr(env, "reference_values"):  # once per training, off the hot path
-                results = self.evaluator.evaluate(reference_table(env), self.cfg.eval_steps)
+                results = self.evaluator.evaluate(
+                    reference_table(env), self.cfg.eval_steps, on_state_index=True
+                )
                 out = [{f"reference_{k}": v for k, v in res.items()} for res in results]
             if hasattr(env, "shortest_steps"):
                 for r in range(R):

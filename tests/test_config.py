@@ -120,7 +120,8 @@ def test_compose_config_knows_where_train_py_writes(tmp_path, train_py, override
     assert summary_file == tmp_path / composed.run_dir / "summary.json"
     summary = json.loads(summary_file.read_text())
     assert summary["variant"] == composed.variant and summary["env"] == composed.env_label
-    assert summary["config"] == OmegaConf.to_container(composed.cfg)
+    # the config as validated: what a null resolves to (env.encoding) is what ran
+    assert summary["config"] == OmegaConf.to_container(OmegaConf.structured(composed.config))
 
 
 def test_draw_map_script(tmp_path, capsys):

@@ -80,3 +80,83 @@ def test_env_options_and_yaml_agree():
             if isinstance(default, str):
                 value, default = value.strip(), default.strip()
             assert value == default, key
+
+
+FEATURE_ENVS = {
+    "moving_target/relative": lambda **kw: MovingTargetEnv(
+        n_robots=3, num_envs=16, max_steps=20, grid_size=5, **kw
+    ),
+    "moving_target/absolute": lambda **kw: MovingTargetEnv(
+        n_robots=3, num_envs=16, max_steps=20, grid_size=5, observation="absolute", **kw
+    ),
+    "box_pushing": lambda **kw: BoxPushingEnv(
+        n_robots=2, num_envs=8, layout=SMALL_MAP, max_steps=30, **kw
+    ),
+}
+
+
+def _index_from_features(env, features: torch.Tensor) -> torch.Tensor:
+    """The state index that a feature vector encodes, decoded by hand from the documented layout."""
+    if isinstance(env, MovingTargetEnv):
+        G = env.grid_size
+        coords = torch.round(features[..., :-1] * (G - 1)).long()
+        holding = features[..., -1].bool()
+        if env.observation_mode == "relative":
+            offset = coords + (G - 1)
+            index = offset[..., 0] * (2 * G - 1) + offset[..., 1]
+        else:
+            own = coords[..., 0] * G + coords[..., 1]
+            index = own * G * G + coords[..., 2] * G + coords[..., 3]
+        return index.masked_fill(holding, env.holding_state)
+    H, W = env.height, env.width
+    row = torch.round(features[..., 0] * (H - 1)).long()
+    col = torch.round(features[..., 1] * (W - 1)).long()
+    own = row * W + col
+    searching, pushing, waiting = features[..., 6:9].bool().unbind(-1)
+    index = torch.where(pushing, env.n_cells + own, own)  # pushing robots stand on the box
+    assert torch.equal(searching | pushing | waiting, torch.ones_like(searching))
+    return index.masked_fill(waiting, env.waiting_state)
+
+
+@pytest.mark.parametrize("name", sorted(FEATURE_ENVS))
+def test_features_encode_the_same_local_state_as_the_index(name):
+    """encoding=features: a valid TorchRL env whose features are inside their spec, decode to
+    the state index (nothing lost, nothing added to what a robot sees, but the box task's
+    documented extras), and leave the dynamics unchanged."""
+    from torchrl.envs.utils import check_env_specs
+
+    check_env_specs(FEATURE_ENVS[name](encoding="features", seed=4))
+    features_env = FEATURE_ENVS[name](encoding="features", seed=4)
+    index_env = FEATURE_ENVS[name](seed=4)
+    spec = features_env.full_observation_spec["agents", "observation"]
+    assert spec.dtype == torch.float32 and spec.shape[-1] == features_env.n_features
+    B, n = features_env.num_envs, features_env.n_robots
+    actions = torch.randint(0, 4, (200, B, n), generator=torch.Generator().manual_seed(1))
+    features_env.reset()
+    index_env.reset()
+    for action in actions:
+        features, _ = features_env.observation()
+        assert spec.is_in(features)
+        index = index_env.observation()[0]
+        assert torch.equal(features_env.state_index(), index)
+        assert torch.equal(_index_from_features(features_env, features), index)
+        a, b = features_env.step_tensors(action), index_env.step_tensors(action)
+        assert torch.equal(a.reward, b.reward) and torch.equal(a.terminated, b.terminated)
+        for env, t in ((features_env, a), (index_env, b)):
+            env.reset_finished(t.terminated | t.truncated)
+
+
+def test_box_features_show_the_walls_around_the_robot():
+    """The local wall view: 1 for every neighbour cell that is a wall or off the grid."""
+    env = BoxPushingEnv(n_robots=2, num_envs=1, layout=SMALL_MAP, encoding="features", seed=0)
+    env.reset()
+    view = env.observation()[0][0, 0, 9:]  # both robots start on S, the corner (0, 0)
+    # row-major neighbours of (0, 0): three above, left, right (free), below-left, below, below-right
+    assert view.tolist() == [1, 1, 1, 1, 0, 1, 0, 0]
+    # cell (1, 2): above-right (0, 3) is a wall, below-left (2, 1) is a wall
+    assert env.wall_view[1 * 4 + 2].tolist() == [0, 0, 1, 0, 0, 1, 0, 0]
+
+
+def test_a_bad_encoding_names_the_choices():
+    with pytest.raises(ValueError, match=r"env.encoding='onehot' is not allowed; choose one of"):
+        MovingTargetEnv(encoding="onehot")

@@ -212,12 +212,53 @@ def test_q_mlp_refuses_what_it_does_not_do():
         (["q=mlp", "q.buffer_size=10", "q.batch_size=20"], "q.buffer_size=10 is not allowed"),
         (["q=mlp", "q.activation=swish"], "q.activation='swish' is not allowed; choose one of"),
         (["q=mlp", "compile=true"], "compile=true fuses the tabular step"),
-        (["q=mlp", "runs=2"], "runs=2 with q=mlp is not supported yet"),
         (["q=mlp", "algo=hysteretic"], "algo.beta=0.1 (hysteresis) is a tabular step size"),
         (["q=mlp", "algo=reference"], "algo=reference is a fixed policy"),
+        (["env.encoding=features"], "env.encoding=features is not allowed with q=table"),
     ]:
         with pytest.raises(ValueError, match=re.escape(message)):
             config(*overrides)
+
+
+def test_q_mlp_reads_features_by_default_and_the_index_on_request():
+    """``q=mlp`` picks the env's float features; ``env.encoding=index`` gives it the one-hot
+    state; a table refuses features however it is built."""
+    from dcm_torchrl.config import DCMConfig
+    from dcm_torchrl.modules import RobotMLP
+
+    for overrides, encoding, network, width in [
+        (["q=mlp"], "features", RobotMLP, 3),
+        (["q=mlp", "env.observation=absolute"], "features", RobotMLP, 5),
+        (["q=mlp", "env=box_pushing", "algo.beta=null"], "features", RobotMLP, 17),
+        (["q=mlp", "env.encoding=index"], "index", OneHotMLP, 362),
+        ([], "index", None, None),
+    ]:
+        cfg = config("robots=2", *overrides)
+        assert cfg.env.encoding == encoding, overrides
+        env = make_env(cfg.env, n_robots=2, num_envs=2)
+        learner = build_learner(cfg.algo, env, seed=0, q=cfg.q)
+        if network is None:
+            assert isinstance(learner, TabularLearner)
+            continue
+        assert type(learner.q_network) is network
+        assert learner.q_network.mlp.n_agent_inputs == width
+    with pytest.raises(ValueError, match=r"env.encoding=features is not allowed with q=table"):
+        build_learner(DCMConfig(), MovingTargetEnv(n_robots=2, encoding="features"), seed=0)
+
+
+def test_a_network_with_the_wrong_output_shape_is_refused(monkeypatch):
+    """A user network must map ``[*B, n, ...]`` to ``[*B, n, A]``; anything else is named."""
+    from dcm_torchrl.algorithms import Q_FUNCTIONS, QFunction
+    from dcm_torchrl.config import MLPQConfig
+
+    monkeypatch.setitem(
+        Q_FUNCTIONS, "mlp", QFunction(MLPQConfig, lambda q, env: torch.nn.Linear(3, 5))
+    )
+    cfg = config("robots=2", "q=mlp")
+    env = make_env(cfg.env, n_robots=2, num_envs=2)
+    message = r"q=mlp: the network maps observations \(2, 2, 3\) .* to \(2, 2, 5\); it must give"
+    with pytest.raises(ValueError, match=message):
+        build_learner(cfg.algo, env, seed=0, q=cfg.q)
 
 
 def test_a_network_of_your_own_trains_through_train_py(tmp_path, train_py):
@@ -268,13 +309,49 @@ def _train_with_the_example(tmp_path, train_py, examples, dueling_network, Neura
     assert set(state) == {
         f"{m}.{p}" for m in ("body.0", "value", "advantage") for p in ("weight", "bias")
     }
-    assert state["body.0.weight"].shape == (16, 362)  # one-hot of the relative states
+    assert state["body.0.weight"].shape == (16, 3)  # the relative features (d_row, d_col, holding)
     built = build_learner(
         config("robots=2").algo,
-        make_env(config().env, n_robots=2, num_envs=2),
+        make_env(config("q=mlp").env, n_robots=2, num_envs=2),
         seed=0,
         q=dueling_network.DuelingQConfig(hidden=8),
     )
-    assert isinstance(built, Neural) and isinstance(built.q_network, dueling_network.DuelingOneHot)
+    assert isinstance(built, Neural) and isinstance(
+        built.q_network, dueling_network.DuelingQNetwork
+    )
     with pytest.raises(ValueError, match=r"q.hidden=0 is not allowed"):
         dueling_network.DuelingQConfig(hidden=0)
+
+
+@pytest.mark.parametrize("extra", [[], ["env=box_pushing", "algo=vdn", "algo.beta=null"]])
+def test_a_network_run_inside_a_batch_of_runs_is_the_run_alone(extra):
+    """``runs=3`` trains three networks in one process (a RunStack, one buffer row per step
+    holding the three runs, per-run replay streams); each is bit for bit the run trained alone:
+    weights, training curves and greedy evaluations."""
+    from dcm_torchrl.trainer import Trainer
+
+    common = [
+        "q=mlp",
+        "robots=2",
+        "num_envs=4",
+        "total_steps=80",
+        "log_interval=20",
+        "eval_interval=40",
+        "eval_steps=20",
+        "q.learning_starts=32",
+        "q.batch_size=32",
+        *extra,
+    ]
+    batched = Trainer(config(*common, "runs=3", "seed=5"))
+    batched.train()
+    for r in range(3):
+        alone = Trainer(config(*common, f"seed={5 + r}"))
+        summary = alone.train()
+        a, b = alone.learner.run_state()["q_network"], batched.learner.run_state(r)["q_network"]
+        assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a), r
+        for key in ("history", "eval_history", "final"):  # NaN-safe, timings left out
+            mine, theirs = (
+                json.dumps({k: v for k, v in s[key].items() if "per_second" not in k})
+                for s in (summary, batched.summaries[r])
+            )
+            assert mine == theirs, (r, key)

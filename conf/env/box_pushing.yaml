@@ -16,6 +16,7 @@ layout: |
   ..........
   .........E
 max_steps: 500
+encoding: null  # index (tables) | features (networks) | null: what q= takes
 step_reward: -1.0
 bump_reward: -90.0
 find_reward: 180.0

@@ -6,6 +6,7 @@ defaults:
 grid_size: 10
 max_steps: 500
 observation: relative
+encoding: null  # index (tables) | features (networks) | null: what q= takes
 step_reward: -1.0
 bump_reward: -90.0
 grab_reward: 180.0

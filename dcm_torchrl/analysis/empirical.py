@@ -42,6 +42,7 @@ def self_loop_learner(cfg, n: int, matrix=None):
         envs_per_run=2,  # the checks may step several copies of a transition at once
         n_states=1,
         n_actions=1,
+        encoding="index",
         device=torch.device("cpu"),
     )
     learner = build_learner(cfg, env, seed=0, dtype=DTYPE)  # the update's scratch follows it

@@ -37,13 +37,17 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from dcm_torchrl.checks import check_at_least
+from dcm_torchrl.checks import check, check_at_least
 from dcm_torchrl.compiled import host_read_is_free
 from dcm_torchrl.envs import grid
 from dcm_torchrl.rng import CounterRNG, env_keys, run_seeds
 from dcm_torchrl.transition import Transition
 
 State = dict[str, torch.Tensor]
+
+#: How a robot's observation is written: its local state index (what a table looks up) or float
+#: features (what a network reads); ``env.encoding``.
+ENCODINGS = ("index", "features")
 
 
 @dataclasses.dataclass
@@ -58,9 +62,16 @@ class GridTaskConfig:
     max_steps: int = 500  # truncate an episode after this many steps
     step_reward: float = -1.0  # reward of an ordinary move
     bump_reward: float = -90.0  # reward of a move into a wall or off the grid (the robot stays)
+    # index (tables) | features (networks) | null: what the Q function takes (train.py's q=)
+    encoding: str | None = None
 
     def __post_init__(self):
         check_at_least("env.max_steps", self.max_steps, 1)
+        check(
+            self.encoding is None or self.encoding in ENCODINGS,
+            f"env.encoding={self.encoding!r} is not allowed; choose one of {list(ENCODINGS)} "
+            "(or null: what the Q function takes)",
+        )
 
 
 def _where_env(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -73,8 +84,11 @@ class MultiRobotGridEnv(EnvBase):
 
     Keys (``B = num_envs``, ``n = n_robots``), TorchRL multi-agent layout:
 
-    - ``("agents", "observation")``: ``[B, n]`` int64, robot i's local state index ``s_i``
-      in ``[0, n_states)``.
+    - ``("agents", "observation")``: with ``encoding="index"`` (the default) ``[B, n]`` int64,
+      robot i's local state index ``s_i`` in ``[0, n_states)``; with ``encoding="features"``
+      ``[B, n, n_features]`` float32, the same local state as bounded float features (what a
+      network reads; each task documents its features). :meth:`state_index` gives the index
+      under either encoding.
     - ``("agents", "waiting")``: ``[B, n]`` bool, True for a robot that has finished its part
       (holds the target, or waits at the box) and whose action is ignored.
     - ``("agents", "position")``: ``[B, n, 2]`` int64 ``(row, col)``.
@@ -117,6 +131,7 @@ class MultiRobotGridEnv(EnvBase):
         device: torch.device | str = "cpu",
         seed: int | None = None,
         n_runs: int = 1,
+        encoding: str | None = "index",
     ):
         # n_robots, num_envs >= 1 are TrainConfig's rules (robots, num_envs); how the batch
         # splits into runs is the env's own.
@@ -130,12 +145,17 @@ class MultiRobotGridEnv(EnvBase):
         self.n_states = n_states
         self.max_steps = max_steps
         self.n_runs = n_runs
+        self.encoding = "index" if encoding is None else encoding
+        check(
+            self.encoding in ENCODINGS,
+            f"encoding={encoding!r} is not allowed; choose one of {list(ENCODINGS)}",
+        )
         self.envs_per_run = num_envs // n_runs
         self.run_seeds = list(range(n_runs))
         self.rng = CounterRNG(env_keys(self.run_seeds, self.envs_per_run, device=self.device))
         self.move_table = grid.deltas(self.device)
         self._state: State | None = None
-        self._obs: torch.Tensor | None = None  # [B, n] observation of the current state
+        self._obs: torch.Tensor | None = None  # [B, n] (or [B, n, F]) observation, encoded
         self._make_specs()
         if seed is not None:
             self.set_seed(seed)
@@ -181,6 +201,14 @@ class MultiRobotGridEnv(EnvBase):
         """Local state indices ``[B, n]`` int64."""
         raise NotImplementedError
 
+    def _features(self, state: State) -> torch.Tensor:
+        """The same local states as float features ``[B, n, F]`` (``encoding="features"``)."""
+        raise NotImplementedError(f"{type(self).__name__} has no feature encoding")
+
+    def _feature_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(low [F], high [F])`` of :meth:`_features`; ``F`` is :attr:`n_features`."""
+        raise NotImplementedError(f"{type(self).__name__} has no feature encoding")
+
     def _extra_specs(self) -> dict:
         """Task-specific root observation specs (leaf specs with shape ``[B, ...]``)."""
         return {}
@@ -194,9 +222,7 @@ class MultiRobotGridEnv(EnvBase):
         high = torch.tensor([self.height - 1, self.width - 1], device=dev).expand(*B, n, 2)
         self.full_observation_spec = Composite(
             agents=Composite(
-                observation=Categorical(
-                    self.n_states, shape=(*B, n), dtype=torch.int64, device=dev
-                ),
+                observation=self._observation_spec(),
                 waiting=Categorical(2, shape=(*B, n), dtype=torch.bool, device=dev),
                 position=Bounded(
                     low=torch.zeros_like(high),
@@ -234,6 +260,26 @@ class MultiRobotGridEnv(EnvBase):
             done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=B, device=dev
         )
 
+    def _observation_spec(self):
+        B, n, dev = self.batch_size, self.n_robots, self.device
+        if self.encoding == "index":
+            self.n_features = None
+            return Categorical(self.n_states, shape=(*B, n), dtype=torch.int64, device=dev)
+        low, high = self._feature_bounds()  # [F]
+        self.n_features = F = low.numel()
+        shape = (*B, n, F)
+        return Bounded(
+            low=low.to(dev).expand(shape),
+            high=high.to(dev).expand(shape),
+            shape=shape,
+            dtype=torch.float32,
+            device=dev,
+        )
+
+    def _encode(self, state: State) -> torch.Tensor:
+        """The observation under :attr:`encoding`: ``[B, n]`` indices or ``[B, n, F]`` features."""
+        return self._observe(state) if self.encoding == "index" else self._features(state)
+
     # ------------------------------------------------------------------ shared state machine
     def _fresh_state(self) -> State:
         state = self._spawn()
@@ -254,7 +300,7 @@ class MultiRobotGridEnv(EnvBase):
         step_count = state["step_count"] + 1
         next_state["step_count"] = step_count
         truncated = (step_count >= self.max_steps) & ~terminated
-        next_observation = self._observe(next_state)
+        next_observation = self._encode(next_state)
         self._state, self._obs = next_state, next_observation
         return Transition(
             observation=observation,
@@ -270,7 +316,7 @@ class MultiRobotGridEnv(EnvBase):
 
     def _current_observation(self) -> torch.Tensor:
         if self._obs is None:
-            self._obs = self._observe(self._state)
+            self._obs = self._encode(self._state)
         return self._obs
 
     def _reset_where(self, mask: torch.Tensor | None) -> None:
@@ -289,10 +335,13 @@ class MultiRobotGridEnv(EnvBase):
             self._state = {k: _where_env(mask, spawn[k], v) for k, v in self._state.items()}
         # Observed now, not lazily: the cache is then a tensor at the start of every step,
         # which a compiled step relies on (a None there would be a different graph).
-        self._obs = self._observe(self._state)
+        self._obs = self._encode(self._state)
 
     def phase_of(self, observation: torch.Tensor) -> torch.Tensor | None:
-        """Phase index of each state ``[*B]`` (into :attr:`phase_names`, -1 for none), or None."""
+        """Phase index of each state ``[*B]`` (into :attr:`phase_names`, -1 for none), or None.
+
+        ``observation``: an observation under this env's :attr:`encoding`.
+        """
         return None
 
     def adopt_layout(self, other: MultiRobotGridEnv) -> None:
@@ -320,8 +369,15 @@ class MultiRobotGridEnv(EnvBase):
         self._reset_where(done)
 
     def observation(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Current ``(observation [B, n], waiting [B, n])``."""
+        """Current ``(observation [B, n] or [B, n, F], waiting [B, n])``."""
         return self._current_observation(), self._state["waiting"]
+
+    def state_index(self) -> torch.Tensor:
+        """Current local state indices ``[B, n]`` under either encoding (what a fixed table,
+        such as the reference policy, looks up)."""
+        if self.encoding == "index":
+            return self._current_observation()
+        return self._observe(self._state)
 
     @property
     def state(self) -> State:
@@ -404,5 +460,5 @@ class MultiRobotGridEnv(EnvBase):
         """Restores :meth:`get_env_state`'s output."""
         state = saved["state"]
         self._state = None if state is None else {k: v.to(self.device) for k, v in state.items()}
-        self._obs = None if state is None else self._observe(self._state)
+        self._obs = None if state is None else self._encode(self._state)
         self.rng.set_state(saved["rng"])

@@ -79,6 +79,13 @@ class BoxPushingEnv(MultiRobotGridEnv):
     **States** (``S = 2 H W + 1``): a searching robot's own cell ``c`` in ``[0, H W)``; during the
     push, ``H W + box cell``; a waiting robot, the single waiting state ``2 H W``.
 
+    **Features** (``encoding="features"``, 17 floats, coordinates divided by the side minus 1):
+    own cell (2), box (2), exit (2), phase one-hot (search, push, waiting; 3) and the local wall
+    view, 1 for each of the 8 cells around the robot that is a wall or off the grid (row-major,
+    the robot's own cell left out). During the push the robots stand on the box. A waiting
+    robot's features are zero but for its phase, so that, as with the index, all waiting robots
+    look alike. Unlike the index, the features tell a searching robot where the box is.
+
     Keys: those of :class:`~dcm_torchrl.envs.base.MultiRobotGridEnv` plus ``"box_position"``
     ``[B, 2]`` int64.
 
@@ -112,9 +119,15 @@ class BoxPushingEnv(MultiRobotGridEnv):
         self._draw_home = True
         self._fixed_home: torch.Tensor | None = None  # [R] box cell per run, set by adopt_layout
         super().__init__(
-            height=H, width=W, n_states=2 * self.n_cells + 1, max_steps=config.max_steps, **run
+            height=H,
+            width=W,
+            n_states=2 * self.n_cells + 1,
+            max_steps=config.max_steps,
+            encoding=config.encoding,
+            **run,
         )
         self.walls = self.map.walls.to(self.device)  # [H * W]
+        self.wall_view = self._local_wall_view()  # [H * W, 8]
         self.candidates = box_candidates(self.map).to(self.device)  # [K] cells the box may use
         self.exit_position = grid.cell_position(
             torch.tensor(self.map.exit, device=self.device), W
@@ -215,6 +228,45 @@ class BoxPushingEnv(MultiRobotGridEnv):
         }
         return next_state, reward, terminated
 
+    #: Feature layout: own (2), box (2), exit (2), phase one-hot (3), local wall view (8).
+    N_FEATURES = 17
+
+    def _feature_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.zeros(self.N_FEATURES), torch.ones(self.N_FEATURES)
+
+    def _local_wall_view(self) -> torch.Tensor:
+        """``[H W, 8]``: 1 where a neighbour of the cell (row-major 3 x 3, centre left out) is a
+        wall or off the grid."""
+        H, W = self.height, self.width
+        padded = torch.ones(H + 2, W + 2)
+        padded[1:-1, 1:-1] = self.map.walls.view(H, W).float()
+        view = padded.unfold(0, 3, 1).unfold(1, 3, 1).reshape(H * W, 9)  # [C, 9]
+        return view[:, [0, 1, 2, 3, 5, 6, 7, 8]].contiguous().to(self.device)
+
+    def _features(self, state: State) -> torch.Tensor:
+        position, box, waiting = state["position"], state["box"], state["waiting"]
+        B, n = waiting.shape
+        scale = torch.tensor(
+            [1.0 / max(self.height - 1, 1), 1.0 / max(self.width - 1, 1)], device=self.device
+        )
+        pushing = state["found"].all(-1, keepdim=True).expand(B, n)  # [B, n]
+        searching = ~pushing & ~waiting
+        phase = torch.stack((searching, pushing, waiting), -1).float()  # [B, n, 3]
+        coords = torch.cat(
+            (
+                position * scale,  # [B, n, 2]
+                (box * scale).unsqueeze(1).expand(B, n, 2),
+                (self.exit_position * scale).expand(B, n, 2),
+            ),
+            -1,
+        )  # [B, n, 6]
+        view = self.wall_view[grid.cell_index(position, self.width)]  # [B, n, 8]
+        features = torch.cat((coords, phase, view), -1)  # [B, n, 17]
+        # A waiting robot keeps only its phase flag.
+        keep = torch.zeros(self.N_FEATURES, dtype=torch.bool, device=self.device)
+        keep[8] = True
+        return features.masked_fill(waiting.unsqueeze(-1) & ~keep, 0.0)
+
     def _observe(self, state: State) -> torch.Tensor:
         own = grid.cell_index(state["position"], self.width)  # [B, n] search states
         push = (self.n_cells + grid.cell_index(state["box"], self.width)).unsqueeze(-1)  # [B, 1]
@@ -223,7 +275,10 @@ class BoxPushingEnv(MultiRobotGridEnv):
 
     # ------------------------------------------------------------------ phases and references
     def phase_of(self, observation: torch.Tensor) -> torch.Tensor:
-        """0 for search states, 1 for push states, -1 for the waiting state; ``[*B]`` int64."""
+        """0 for search states, 1 for push states, -1 for the waiting state; ``[*B]`` int64
+        (None under ``encoding="features"``: phases label a table's per-entry dQ)."""
+        if self.encoding != "index":
+            return None
         phase = (observation >= self.n_cells).long()
         return phase.masked_fill(observation == self.waiting_state, -1)
 

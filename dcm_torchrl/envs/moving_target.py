@@ -53,6 +53,11 @@ class MovingTargetEnv(MultiRobotGridEnv):
       ``(2 G - 1)^2`` states (361 for G = 10), plus one **holding state** (index 361).
     - ``observation="absolute"``: ``(own cell, target cell)``, ``G^4`` states, plus the holding state.
 
+    With ``encoding="features"`` the same local state is written as float features, coordinates
+    divided by ``G - 1``: ``relative``: ``(d_row, d_col, holding)`` in ``[-1, 1]^2 x {0, 1}``;
+    ``absolute``: ``(own_row, own_col, target_row, target_col, holding)`` in ``[0, 1]^4 x {0, 1}``.
+    A holding robot's coordinates are zeroed, so that, as with the index, all holders look alike.
+
     The holding state is an index no searching robot ever has. This matters for DCM-MultiQ: if a
     holder shared an index with a searching robot (e.g. offset (0, 0)), the holders' values in the
     ``1/n`` mix could come from an entry trained by searching robots (see ``docs/results.md``).
@@ -94,6 +99,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
             width=grid_size,
             n_states=self.holding_state + 1,
             max_steps=config.max_steps,
+            encoding=config.encoding,
             **run,
         )
 
@@ -175,6 +181,21 @@ class MovingTargetEnv(MultiRobotGridEnv):
         values = torch.zeros(self.n_states, grid.N_MOVES, device=self.device)
         values[: self.holding_state] = good.float()
         return values  # [S, A]
+
+    def _feature_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.observation_mode == "relative":
+            return torch.tensor([-1.0, -1.0, 0.0]), torch.ones(3)
+        return torch.zeros(5), torch.ones(5)
+
+    def _features(self, state: State) -> torch.Tensor:
+        position, target, holding = state["position"], state["target"], state["waiting"]
+        scale = 1.0 / (self.grid_size - 1)
+        if self.observation_mode == "relative":
+            coords = (target.unsqueeze(1) - position) * scale  # [B, n, 2]
+        else:
+            coords = torch.cat((position, target.unsqueeze(1).expand_as(position)), -1) * scale
+        coords = coords.masked_fill(holding.unsqueeze(-1), 0.0)  # [B, n, 2 or 4]
+        return torch.cat((coords, holding.unsqueeze(-1)), -1).float()  # [B, n, F]
 
     def _observe(self, state: State) -> torch.Tensor:
         position, target, holding = state["position"], state["target"], state["waiting"]

@@ -7,7 +7,7 @@ from dcm_torchrl.modules.exploration import (
     boltzmann_sample,
     greedy_random_ties,
 )
-from dcm_torchrl.modules.networks import OneHotMLP
+from dcm_torchrl.modules.networks import OneHotMLP, RobotMLP, RunStack
 from dcm_torchrl.modules.qtable import QTable, q_value_module
 
 __all__ = [
@@ -15,6 +15,8 @@ __all__ = [
     "EpsilonGreedyPolicy",
     "OneHotMLP",
     "QTable",
+    "RobotMLP",
+    "RunStack",
     "Schedule",
     "boltzmann_sample",
     "greedy_random_ties",

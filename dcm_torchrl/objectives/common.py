@@ -58,7 +58,8 @@ class MultiRobotTDLoss(LossModule):
         """Tensordict keys the loss reads; rename them with ``set_keys``.
 
         Attributes:
-            observation: local state indices ``[B, n]`` (also read under ``"next"``).
+            observation: local observations, ``[B, n]`` indices or ``[B, n, F]`` features (also read
+                under ``"next"``).
             action: actions taken ``[B, n]``.
             reward: rewards ``[B, n, 1]``, read under ``"next"``.
             waiting: robots that took no part in the step ``[B, n]`` (read at the current step).
@@ -167,20 +168,36 @@ class MultiRobotTDLoss(LossModule):
             return target + chosen  # -inf except at the online greedy action
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_value``: half the mean squared TD error over the robots that learn, per run,
+        summed over runs.
+
+        A batch ``[B]`` is one run; a batch ``[R, B]`` (``R`` networks stacked, see
+        :class:`~dcm_torchrl.modules.RunStack`) holds R runs, each reduced on its own, so that
+        each run's gradient is the one it would have alone.
+        """
         keys = self.tensor_keys
-        observation = tensordict.get(keys.observation)  # [B, n]
-        action = tensordict.get(keys.action)  # [B, n]
-        q = self.q_network(observation)  # [B, n, A]
-        q_taken = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)  # [B, n]
-        next_q = self.next_action_values(tensordict.get(("next", keys.observation)))  # [B, n, A]
+        observation = tensordict.get(keys.observation)  # [*R, B, n] indices or [*R, B, n, F]
+        action = tensordict.get(keys.action)  # [*R, B, n]
+        lead = action.shape[:-1]  # [*R, B]
+
+        def flat(x):  # [*R, B, ...] -> [R B, ...]: the TD formulas see one batch
+            return None if x is None else x.reshape(-1, *x.shape[len(lead) :])
+
+        q = self.q_network(observation)  # [*R, B, n, A]
+        q_taken = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)  # [*R, B, n]
+        next_q = self.next_action_values(tensordict.get(("next", keys.observation)))
         delta, update = self.td_error(
-            q_taken,
-            next_q,
-            tensordict.get(("next", keys.reward)).squeeze(-1),
-            tensordict.get(("next", keys.terminated)).reshape(observation.shape[:-1]),
-            tensordict.get(keys.waiting),
-            tensordict.get(("next", keys.position), None),
+            flat(q_taken),
+            flat(next_q),  # [R B, n, A]
+            flat(tensordict.get(("next", keys.reward)).squeeze(-1)),
+            tensordict.get(("next", keys.terminated)).reshape(-1),
+            flat(tensordict.get(keys.waiting)),
+            flat(tensordict.get(("next", keys.position), None)),
+        )  # [R B, n] each
+        runs = lead[:-1].numel()
+        mask = update.to(delta.dtype).view(runs, -1)  # [R, B n]
+        squares = (delta.pow(2).view(runs, -1) * mask).sum(-1)  # [R]
+        loss = 0.5 * (squares / mask.sum(-1).clamp_min(1.0)).sum()
+        return TensorDict(
+            {"loss_value": loss, "td_error": delta.detach().view(*lead, -1)}, batch_size=[]
         )
-        mask = update.to(delta.dtype)
-        loss = 0.5 * (delta.pow(2) * mask).sum() / mask.sum().clamp_min(1.0)
-        return TensorDict({"loss_value": loss, "td_error": delta.detach()}, batch_size=[])

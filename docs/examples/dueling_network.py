@@ -22,21 +22,22 @@ from dcm_torchrl.compose import register_q_function
 from dcm_torchrl.config import NeuralQConfig
 
 
-class DuelingOneHot(nn.Module):
-    """``Q(s, a) = V(s) + A(s, a) - mean_a A(s, a)`` over the one-hot state, shared by robots.
+class DuelingQNetwork(nn.Module):
+    """``Q(o, a) = V(o) + A(o, a) - mean_a A(o, a)`` over a robot's features, shared by robots.
 
-    Maps local states ``[*B, n]`` to ``[*B, n, A]``, the signature every Q function has.
+    Maps the env's features ``[*B, n, F]`` (``env.encoding=features``, the default for a network)
+    to ``[*B, n, A]``, the signature every Q function has; on box pushing the features include
+    the robot's local wall view (docs/environments.md).
     """
 
-    def __init__(self, n_states: int, n_actions: int, hidden: int):
+    def __init__(self, n_features: int, n_actions: int, hidden: int):
         super().__init__()
-        self.n_states = n_states
-        self.body = nn.Sequential(nn.Linear(n_states, hidden), nn.ReLU())
+        self.body = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU())
         self.value = nn.Linear(hidden, 1)
         self.advantage = nn.Linear(hidden, n_actions)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        h = self.body(nn.functional.one_hot(observation.long(), self.n_states).float())
+        h = self.body(observation)  # [*B, n, hidden]
         advantage = self.advantage(h)  # [*B, n, A]
         return self.value(h) + advantage - advantage.mean(-1, keepdim=True)  # [*B, n, A]
 
@@ -56,5 +57,5 @@ class DuelingQConfig(NeuralQConfig):
 register_q_function(
     "dueling",
     DuelingQConfig,
-    lambda q, env: DuelingOneHot(env.n_states, env.n_actions, q.hidden).to(env.device),
+    lambda q, env: DuelingQNetwork(env.n_features, env.n_actions, q.hidden).to(env.device),
 )
