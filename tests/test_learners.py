@@ -90,6 +90,31 @@ def test_the_tabular_dcm_trains_from_a_torchrl_collector_and_replay_buffer():
     assert isinstance(learner, TabularLearner)
 
 
+def test_the_collector_example_trains_tabular_and_neural_dcm():
+    """docs/examples/torchrl_collector.py: TorchRL's Collector drives both learners; each
+    greedy policy ends far above the untrained one (seeds 0-5 of the tabular one: 65-201
+    captures per 1000 steps, seeds 0-3 of the neural one: 235-236, untrained 0.4-14 when this
+    was written; the bounds leave a margin)."""
+    import sys
+
+    from helpers import ROOT
+
+    examples = ROOT / "docs" / "examples"
+    sys.path.insert(0, str(examples))
+    try:
+        import torchrl_collector as example
+    finally:
+        sys.path.remove(str(examples))
+    tabular = example.train_tabular()
+    assert isinstance(tabular, TabularLearner)
+    assert example.greedy_captures(tabular, "index") > 100  # seed 0: 201
+    neural = example.train_neural()
+    assert isinstance(neural, NeuralLearner) and len(neural.buffer) == 16 * 20 * 25
+    assert example.greedy_captures(neural, "features") > 100
+    untrained = example.train_neural(batches=0)
+    assert example.greedy_captures(untrained, "features") < 50
+
+
 # ---------------------------------------------------------------------------- network learners
 def _neural(correlation="uniform", *, tau=0.02, learning_starts=256, batch_size=128, seed=1):
     env = MovingTargetEnv(n_robots=2, num_envs=16, grid_size=4, max_steps=100, seed=seed)

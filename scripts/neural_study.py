@@ -1,0 +1,321 @@
+"""Neural against tabular Q functions on the paper's tasks: the measurements of docs/neural.md.
+
+    python scripts/neural_study.py              # the full study (about 40 min on 2 cores)
+    python scripts/neural_study.py --quick      # a smoke test of every step (the tests)
+
+Every configuration trains ``--seeds`` independent runs in one process (``runs=R``, seeds 5,
+6, ...: held out, the defaults were set on seeds 0-4) and logs each as its own run directory
+under ``--runs`` (train.py's layout below its ``runs/``). Measured, per configuration:
+
+- ``moving``: DCM, IQL and VDN, each with the tables (``q=table``, the state index) and with
+  ``q=mlp`` (the env's float features), on the moving target with 2, 4 and 8 robots and the
+  relative and the absolute observation, all at the same number of joint steps; the greedy
+  policy is evaluated every ``eval_interval`` steps against the hand-coded chaser;
+- ``table_long``: the tables on the relative observation at train.py's default length (20000
+  steps), the number of steps the neural target is held to;
+- ``box``: two robots on the box task, tables (the tuned presets) against ``q=mlp``, against the
+  BFS optimum.
+
+Writes ``<out>/neural_study.md`` (tables: IQM over seeds with a 95 % stratified-bootstrap
+interval, the greedy policy as a percentage of the reference, wall time) and
+``<out>/figures/neural/*.png`` (greedy curves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # runs from a checkout that was not installed, too
+
+from dcm_torchrl.figures import new_figure, save_figure  # noqa: E402
+from dcm_torchrl.io import write_text  # noqa: E402
+from dcm_torchrl.results import find_summaries  # noqa: E402
+from dcm_torchrl.stats import stratified_bootstrap_ci  # noqa: E402
+
+ALGOS = ("dcm", "iql", "vdn")
+Q_FUNCTIONS = ("table", "mlp")
+FIRST_SEED = 5  # held out: the defaults were chosen on seeds 0-4
+
+
+@dataclass(frozen=True)
+class Job:
+    experiment: str
+    overrides: tuple[str, ...]
+
+
+def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: int) -> list[Job]:
+    robots = (2,) if quick else (2, 4, 8)
+    common = (
+        f"runs={seeds}",
+        f"seed={FIRST_SEED}",
+        "progress=false",
+        f"log_interval={max(steps // 10, 1)}",
+    )
+    evaluation = (f"eval_interval={max(steps // 5, 1)}", "eval_steps=1000")
+    jobs = []
+    for observation in ("relative", "absolute"):
+        for n in robots:
+            for algo in ALGOS:
+                for q in Q_FUNCTIONS:
+                    jobs.append(
+                        Job(
+                            "moving",
+                            (
+                                f"algo={algo}",
+                                f"q={q}",
+                                f"robots={n}",
+                                f"env.observation={observation}",
+                                f"total_steps={steps}",
+                                *common,
+                                *evaluation,
+                            ),
+                        )
+                    )
+    for n in robots:
+        for algo in ALGOS:
+            jobs.append(
+                Job(
+                    "table_long",
+                    (
+                        f"algo={algo}",
+                        f"robots={n}",
+                        f"total_steps={long_steps}",
+                        *common,
+                        f"eval_interval={max(long_steps // 5, 1)}",
+                        "eval_steps=1000",
+                    ),
+                )
+            )
+    for algo in ALGOS:
+        for q in Q_FUNCTIONS:
+            beta = ("algo.beta=null",) if q == "mlp" else ()  # hysteresis is a tabular step size
+            jobs.append(
+                Job(
+                    "box",
+                    (
+                        "env=box_pushing",
+                        f"algo={algo}",
+                        f"q={q}",
+                        "robots=2",
+                        *beta,
+                        f"total_steps={box_steps}",
+                        *common,
+                        f"eval_interval={max(box_steps // 5, 1)}",
+                        "eval_steps=1000",
+                    ),
+                )
+            )
+    return jobs
+
+
+def run_job(job: Job, runs_dir: str) -> str:
+    """Trains one configuration (its R runs in one process) as ``python train.py`` would."""
+    from dcm_torchrl.compose import compose_config
+    from dcm_torchrl.trainer import Trainer
+
+    torch.set_num_threads(1)  # processes run in parallel; one thread each
+    composed = compose_config(list(job.overrides))
+    run_dir = Path(runs_dir, job.experiment, *composed.run_dir.parts[1:])
+    Trainer(composed.config).train(run_dir, env_label=composed.env_label)
+    return str(run_dir)
+
+
+# ---------------------------------------------------------------------------- report
+def _key(summary: dict) -> tuple:
+    c = summary["config"]
+    return (
+        c["env"]["name"],
+        c["env"].get("observation", "-"),
+        c["robots"],
+        c["algo"]["name"],
+        c["q"]["name"],
+    )
+
+
+def _groups(runs_dir: Path, experiment: str) -> dict[tuple, list[dict]]:
+    groups: dict[tuple, list[dict]] = {}
+    for s in find_summaries([runs_dir / experiment]):
+        groups.setdefault(_key(s), []).append(s)
+    return groups
+
+
+def _iqm_ci(values: list[float]) -> tuple[float, float, float]:
+    """IQM over seeds and its 95 % stratified-bootstrap interval (summary.json writes NaN as
+    null)."""
+    values = [float("nan") if v is None else v for v in values]
+    return stratified_bootstrap_ci(torch.tensor(values, dtype=torch.float64))
+
+
+def _row(runs: list[dict]) -> dict:
+    metric = runs[0]["success_metric"]
+    greedy = [r["final"][f"eval/{metric}"] for r in runs]
+    reference = [r["final"][f"eval/reference_{metric}"] for r in runs]
+    percent = [100 * g / ref for g, ref in zip(greedy, reference, strict=True)]
+    row = {
+        "seeds": [r["seed"] for r in runs],
+        "greedy": _iqm_ci(greedy),
+        "percent": _iqm_ci(percent),
+        "worst_percent": min(percent),
+        "reference": sum(reference) / len(reference),
+        "training": _iqm_ci([r["final"][metric] for r in runs]),
+        "steps": runs[0]["total_steps"],
+        "wall_s": runs[0]["wall_time_s"],  # the process that trained all R runs
+    }
+    if "eval/steps_to_finish_over_shortest" in runs[0]["final"]:
+        row["over_shortest"] = _iqm_ci(
+            [r["final"]["eval/steps_to_finish_over_shortest"] for r in runs]
+        )
+    return row
+
+
+def _fmt(ci: tuple[float, float, float], digits: int = 1) -> str:
+    value, low, high = ci
+    return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def _table(groups: dict[tuple, list[dict]], reference_name: str) -> tuple[str, list[dict]]:
+    header = (
+        f"| obs | robots | algo | q | greedy (IQM [95 % CI]) | % of {reference_name} | worst seed "
+        "| training rate | steps | wall s (all seeds) | steps to finish / shortest |\n"
+        + "|---" * 11
+        + "|\n"
+    )
+    lines, rows = [], []
+    for key in sorted(groups):
+        _, observation, n, algo, q = key
+        row = _row(groups[key])
+        rows.append({"key": list(key), **row})
+        lines.append(
+            f"| {observation} | {n} | {algo} | {q} | {_fmt(row['greedy'])} | "
+            f"{_fmt(row['percent'], 0)} | {row['worst_percent']:.0f} % | {_fmt(row['training'])} "
+            f"| {row['steps']} | {row['wall_s']:.0f} | "
+            f"{_fmt(row['over_shortest'], 2) if 'over_shortest' in row else '-'} |"
+        )
+    return header + "\n".join(lines) + "\n", rows
+
+
+def _curves_figure(groups: dict[tuple, list[dict]], path: Path, robots) -> Path:
+    observations = ("relative", "absolute")
+    fig, axes = new_figure(
+        len(observations), len(robots), figsize=(4 * len(robots), 6.5), squeeze=False
+    )
+    styles = {"table": "--", "mlp": "-"}
+    colors = {"dcm": "tab:blue", "iql": "tab:orange", "vdn": "tab:green"}
+    for i, observation in enumerate(observations):
+        for j, n in enumerate(robots):
+            ax = axes[i][j]
+            for (_, obs, m, algo, q), runs in sorted(groups.items()):
+                if obs != observation or m != n:
+                    continue
+                metric = runs[0]["success_metric"]
+                steps = runs[0]["eval_history"]["step"]
+                percent = torch.tensor(
+                    [
+                        [
+                            100 * g / max(r["final"][f"eval/reference_{metric}"], 1e-9)
+                            for g in r["eval_history"][metric]
+                        ]
+                        for r in runs
+                    ]
+                )  # [seeds, evaluations]
+                ax.plot(
+                    steps,
+                    percent.mean(0),
+                    styles[q],
+                    color=colors[algo],
+                    label=f"{algo}, q={q}",
+                )
+            ax.axhline(95, color="grey", linewidth=0.8, linestyle=":")
+            ax.set_title(f"{observation}, {n} robots", fontsize=9)
+            ax.set_ylim(0, 115)
+            ax.set_xlabel("joint steps")
+            if j == 0:
+                ax.set_ylabel("greedy captures, % of the chaser")
+    axes[0][0].legend(fontsize=7)
+    return save_figure(fig, path)
+
+
+def write_report(
+    runs_dir: Path, out: Path, command: str, minutes: float, robots, jobs: int
+) -> Path:
+    figures = out / "figures" / "neural"
+    sections, data = [], {}
+    for experiment, reference in (
+        ("moving", "chaser"),
+        ("table_long", "chaser"),
+        ("box", "BFS policy"),
+    ):
+        groups = _groups(runs_dir, experiment)
+        if not groups:
+            continue
+        table, rows = _table(groups, reference)
+        data[experiment] = rows
+        sections.append(f"### {experiment}\n\n{table}")
+        if experiment == "moving":
+            figure = _curves_figure(groups, figures / "greedy_curves.png", robots)
+            sections.append(f"![greedy curves]({figure.relative_to(out).as_posix()})\n")
+    text = (
+        "# Neural study: measured numbers\n\n"
+        f"Generated by `{command}` ({minutes:.0f} min; one thread per training process, "
+        f"{jobs} processes at a time); read in docs/neural.md. Greedy: captures (tasks) per 1000 steps of the "
+        "saved policy, played greedily on a fresh evaluation env at the end of training; "
+        "% of the reference: per seed, against the hand-coded chaser (BFS policy) on the same "
+        "evaluation env; training rate: the success rate of the exploring policy over the "
+        "last 10 % of training.\n\n" + "\n".join(sections)
+    )
+    path = out / "neural_study.md"
+    write_text(path, text)
+    write_text(out / "figures" / "neural" / "neural_study.json", json.dumps(data, indent=1))
+    return path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="tiny runs: check the pipeline")
+    parser.add_argument("--seeds", type=int, default=None, help="runs per configuration (5)")
+    parser.add_argument("--steps", type=int, default=None, help="moving-target steps (5000)")
+    parser.add_argument("--box-steps", type=int, default=None, help="box-task steps (10000)")
+    parser.add_argument("--jobs", type=int, default=2, help="training processes in parallel")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "neural_study")
+    parser.add_argument("--out", type=Path, default=None, help="report directory (docs/)")
+    args = parser.parse_args(argv)
+
+    quick = args.quick
+    seeds = args.seeds or (2 if quick else 5)
+    steps = args.steps or (100 if quick else 5000)
+    box_steps = args.box_steps or (100 if quick else 10_000)
+    long_steps = 200 if quick else 20_000
+    # A quick run never writes over the tracked report.
+    out = args.out or (args.runs / "quick_report" if quick else ROOT / "docs")
+    runs_dir = args.runs / ("quick" if quick else "full")
+    jobs = make_jobs(quick, seeds, steps, box_steps, long_steps)
+    if quick:  # one configuration per experiment and Q function is enough to test the pipeline
+        jobs = [j for j in jobs if "algo=dcm" in j.overrides]
+    print(f"{len(jobs)} configurations x {seeds} seeds, {args.jobs} at a time", flush=True)
+    start = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        for k, run_dir in enumerate(pool.map(run_job, jobs, [str(runs_dir)] * len(jobs)), 1):
+            print(f"[{k}/{len(jobs)}] {run_dir}", flush=True)
+    command = "python scripts/neural_study.py" + (" --quick" if quick else "")
+    for flag, value in (("--seeds", args.seeds), ("--steps", args.steps)):
+        command += f" {flag} {value}" if value else ""
+    robots = (2,) if quick else (2, 4, 8)
+    minutes = (time.perf_counter() - start) / 60
+    path = write_report(runs_dir, out, command, minutes, robots, args.jobs)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
