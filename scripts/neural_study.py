@@ -13,6 +13,7 @@ under ``--runs`` (train.py's layout below its ``runs/``). Measured, per configur
   policy is evaluated every ``eval_interval`` steps against the hand-coded chaser;
 - ``table_long``: the tables on the relative observation at train.py's default length (20000
   steps), the number of steps the neural target is held to;
+- ``absolute_long``: ``q=mlp`` IQL on the absolute observation for as many steps;
 - ``box``: two robots on the box task, tables (the tuned presets) against ``q=mlp``, against the
   BFS optimum.
 
@@ -95,6 +96,22 @@ def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: i
                     ),
                 )
             )
+    for n in robots:
+        jobs.append(
+            Job(
+                "absolute_long",
+                (
+                    "algo=iql",
+                    "q=mlp",
+                    f"robots={n}",
+                    "env.observation=absolute",
+                    f"total_steps={long_steps}",
+                    *common,
+                    f"eval_interval={max(long_steps // 5, 1)}",
+                    "eval_steps=1000",
+                ),
+            )
+        )
     for algo in ALGOS:
         for q in Q_FUNCTIONS:
             beta = ("algo.beta=null",) if q == "mlp" else ()  # hysteresis is a tabular step size
@@ -252,6 +269,7 @@ def write_report(
     for experiment, reference in (
         ("moving", "chaser"),
         ("table_long", "chaser"),
+        ("absolute_long", "chaser"),
         ("box", "BFS policy"),
     ):
         groups = _groups(runs_dir, experiment)
@@ -289,6 +307,13 @@ def main(argv=None) -> int:
     parser.add_argument("--jobs", type=int, default=2, help="training processes in parallel")
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "neural_study")
     parser.add_argument("--out", type=Path, default=None, help="report directory (docs/)")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        help="train only the configurations with all these overrides (e.g. q=mlp); the report "
+        "still reads every run directory under --runs",
+    )
     args = parser.parse_args(argv)
 
     quick = args.quick
@@ -301,7 +326,9 @@ def main(argv=None) -> int:
     runs_dir = args.runs / ("quick" if quick else "full")
     jobs = make_jobs(quick, seeds, steps, box_steps, long_steps)
     if quick:  # one configuration per experiment and Q function is enough to test the pipeline
-        jobs = [j for j in jobs if "algo=dcm" in j.overrides]
+        jobs = [j for j in jobs if "algo=dcm" in j.overrides or j.experiment == "absolute_long"]
+    if args.only:
+        jobs = [j for j in jobs if set(args.only) <= set(j.overrides)]
     print(f"{len(jobs)} configurations x {seeds} seeds, {args.jobs} at a time", flush=True)
     start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:

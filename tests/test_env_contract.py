@@ -101,6 +101,9 @@ def _index_from_features(env, features: torch.Tensor) -> torch.Tensor:
         G = env.grid_size
         coords = torch.round(features[..., :-1] * (G - 1)).long()
         holding = features[..., -1].bool()
+        if env.observation_mode == "absolute":  # the offset is the difference of the cells
+            difference = (coords[..., 2:4] - coords[..., 0:2]).masked_fill(holding[..., None], 0)
+            assert torch.equal(coords[..., 4:6], difference)
         if env.observation_mode == "relative":
             offset = coords + (G - 1)
             index = offset[..., 0] * (2 * G - 1) + offset[..., 1]

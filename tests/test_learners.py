@@ -253,7 +253,7 @@ def test_q_mlp_reads_features_by_default_and_the_index_on_request():
 
     for overrides, encoding, network, width in [
         (["q=mlp"], "features", RobotMLP, 3),
-        (["q=mlp", "env.observation=absolute"], "features", RobotMLP, 5),
+        (["q=mlp", "env.observation=absolute"], "features", RobotMLP, 7),
         (["q=mlp", "env=box_pushing", "algo.beta=null"], "features", RobotMLP, 17),
         (["q=mlp", "env.encoding=index"], "index", OneHotMLP, 362),
         ([], "index", None, None),

@@ -16,6 +16,7 @@ def test_the_full_plan_covers_what_docs_neural_reports():
     assert Counter(j.experiment for j in jobs) == {
         "moving": 2 * 3 * 3 * 2,  # observations x robot counts x algorithms x Q functions
         "table_long": 3 * 3,
+        "absolute_long": 3,  # q=mlp IQL, robot counts
         "box": 3 * 2,
     }
     assert len(set(jobs)) == len(jobs)
@@ -32,7 +33,7 @@ def test_quick_study_writes_its_report(tmp_path):
     assert ns.main(["--quick", "--runs", str(tmp_path / "runs"), "--jobs", "1"]) == 0
     report = tmp_path / "runs" / "quick_report"
     text = (report / "neural_study.md").read_text()
-    for section in ("### moving", "### table_long", "### box"):
+    for section in ("### moving", "### table_long", "### absolute_long", "### box"):
         assert section in text
     assert "| relative | 2 | dcm | mlp |" in text and "| absolute | 2 | dcm | table |" in text
     assert (report / "figures" / "neural" / "greedy_curves.png").read_bytes()[:8] == PNG

@@ -55,8 +55,11 @@ class MovingTargetEnv(MultiRobotGridEnv):
 
     With ``encoding="features"`` the same local state is written as float features, coordinates
     divided by ``G - 1``: ``relative``: ``(d_row, d_col, holding)`` in ``[-1, 1]^2 x {0, 1}``;
-    ``absolute``: ``(own_row, own_col, target_row, target_col, holding)`` in ``[0, 1]^4 x {0, 1}``.
-    A holding robot's coordinates are zeroed, so that, as with the index, all holders look alike.
+    ``absolute``: ``(own_row, own_col, target_row, target_col, d_row, d_col, holding)``: both
+    cells and, computed from them, the offset between them (a small MLP learns to subtract
+    slowly: on 2 robots, 20000 steps, seeds 0-4, greedy 59-109 captures per 1000 steps without
+    the offset, 104-120 with it; the chaser makes 119). A holding robot's coordinates are
+    zeroed, so that, as with the index, all holders look alike.
 
     The holding state is an index no searching robot ever has. This matters for DCM-MultiQ: if a
     holder shared an index with a searching robot (e.g. offset (0, 0)), the holders' values in the
@@ -185,16 +188,18 @@ class MovingTargetEnv(MultiRobotGridEnv):
     def _feature_bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self.observation_mode == "relative":
             return torch.tensor([-1.0, -1.0, 0.0]), torch.ones(3)
-        return torch.zeros(5), torch.ones(5)
+        return torch.tensor([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0]), torch.ones(7)
 
     def _features(self, state: State) -> torch.Tensor:
         position, target, holding = state["position"], state["target"], state["waiting"]
         scale = 1.0 / (self.grid_size - 1)
+        offset = target.unsqueeze(1) - position  # [B, n, 2]
         if self.observation_mode == "relative":
-            coords = (target.unsqueeze(1) - position) * scale  # [B, n, 2]
+            coords = offset * scale
         else:
-            coords = torch.cat((position, target.unsqueeze(1).expand_as(position)), -1) * scale
-        coords = coords.masked_fill(holding.unsqueeze(-1), 0.0)  # [B, n, 2 or 4]
+            target = target.unsqueeze(1).expand_as(position)
+            coords = torch.cat((position, target, offset), -1) * scale  # [B, n, 6]
+        coords = coords.masked_fill(holding.unsqueeze(-1), 0.0)  # [B, n, 2 or 6]
         return torch.cat((coords, holding.unsqueeze(-1)), -1).float()  # [B, n, F]
 
     def _observe(self, state: State) -> torch.Tensor:
