@@ -114,6 +114,7 @@ def _learner(
             learning_starts=q.learning_starts,
             updates_per_step=q.updates_per_step,
             tau=q.tau,
+            hard_update_interval=q.hard_update_interval,
             device=env.device,
         )
     check(

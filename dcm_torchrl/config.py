@@ -186,10 +186,12 @@ class NeuralQConfig:
     learning_starts: int = 1_000  # transitions stored before the first gradient step
     updates_per_step: int = 1  # gradient steps per joint step of the envs
     tau: float = 0.01  # soft update of the target parameters, in (0, 1]
+    hard_update_interval: int = 0  # > 0: instead, copy them every this many gradient steps
     double_q: bool = False  # the target evaluates the online network's greedy next action
 
     def __post_init__(self):
         _check_at_least("q.learning_starts", self.learning_starts, 0)
+        _check_at_least("q.hard_update_interval", self.hard_update_interval, 0)
         for key in ("batch_size", "updates_per_step"):
             value = getattr(self, key)
             _check_at_least(f"q.{key}", value, 1)

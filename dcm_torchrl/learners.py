@@ -21,7 +21,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
-from torchrl.objectives import SoftUpdate
+from torchrl.objectives import HardUpdate, SoftUpdate
 
 from dcm_torchrl.modules import QTable
 from dcm_torchrl.modules.exploration import _ActionSelector
@@ -236,8 +236,9 @@ class NeuralLearner(Learner):
         loss: a :class:`~dcm_torchrl.objectives.MultiRobotTDLoss` with ``delay_value=True``.
         policy: the exploration policy.
         seeds: the run seeds (one per run); they key the replay sampling.
-        lr, batch_size, buffer_size, learning_starts, updates_per_step, tau: as named; they come
-            validated from the learner's config (sizes count transitions per run).
+        lr, batch_size, buffer_size, learning_starts, updates_per_step, tau,
+            hard_update_interval: as named; they come validated from the learner's config
+            (sizes count transitions per run).
     """
 
     def __init__(
@@ -253,6 +254,7 @@ class NeuralLearner(Learner):
         learning_starts: int = 1_000,
         updates_per_step: int = 1,
         tau: float = 0.01,
+        hard_update_interval: int = 0,
         device: torch.device | str = "cpu",
     ):
         super().__init__()
@@ -265,7 +267,11 @@ class NeuralLearner(Learner):
         self.loss = loss
         self.policy = policy
         self.optimizer = torch.optim.Adam(loss.parameters(), lr=lr)
-        self.target_updater = SoftUpdate(loss, tau=tau)
+        self.target_updater = (
+            HardUpdate(loss, value_network_update_interval=hard_update_interval)
+            if hard_update_interval > 0
+            else SoftUpdate(loss, tau=tau)
+        )
         self.sampler = RunSampler(list(seeds), device=device)
         self.buffer = TensorDictReplayBuffer(
             storage=LazyTensorStorage(buffer_size, device=device),

@@ -3,6 +3,7 @@
     python scripts/bench.py                       # full run: a few minutes on a 2-core CPU
     python scripts/bench.py --quick               # ~30 s smoke run
     python scripts/bench.py --device cuda --batch 1024,16384,65536
+    python scripts/bench.py --neural-only          # the neural step (q=mlp) at B = 1024, n = 8
 
 An *agent-step* is one robot in one environment advancing one step, so a joint step of ``B``
 environments with ``n`` robots is ``B * n`` agent-steps. Three levels of the package are timed,
@@ -13,6 +14,12 @@ each a superset of the previous one, so that their differences say where time go
 3. ``train``: ``Trainer.train_step()``: as 2, plus the tabular update and the metrics;
 4. ``compiled`` (with ``--compile``): ``train`` with ``compile=true``, the step fused by
    ``torch.compile`` (each configuration compiles once, ~40 s on a 2-core CPU, not timed).
+
+With ``--neural`` (or ``--neural-only``) the **neural training step** is timed too:
+``Trainer.train_step()`` with ``q=mlp`` (the default MLP, replay buffer past
+``learning_starts``, so every step takes its Adam steps) at ``--neural-batch`` x
+``--neural-robots`` (default B = 1024, n = 8) for each observation of ``--neural-obs``, with a
+breakdown of where its time goes (a timer around each real call of the step).
 
 Two ways to batch are timed: the **shared** learner (``B`` environments feed one set of
 tables) and, with ``--runs``, **independent runs** (``runs=B``, one environment and one
@@ -45,6 +52,7 @@ from pathlib import Path
 import torch
 
 from dcm_torchrl.benchmark.harness import ratios, run_all, torchrl_robots
+from dcm_torchrl.benchmark.neural import NEURAL_ENV_OPTIONS
 from dcm_torchrl.benchmark.report import format_report, machine_info
 from dcm_torchrl.config import ENV_CONFIGS
 from dcm_torchrl.io import write_json, write_text
@@ -56,6 +64,8 @@ FULL = {
     "envs": "moving_target,box_pushing",
     "repeats": 3,
     "seconds": 0.5,
+    "neural_batch": "1024",
+    "neural_robots": "8",
 }
 QUICK = {
     "batch": "1,1024",
@@ -63,6 +73,8 @@ QUICK = {
     "envs": "moving_target,box_pushing",
     "repeats": 3,
     "seconds": 0.12,
+    "neural_batch": "1024",
+    "neural_robots": "8",
 }
 
 
@@ -99,12 +111,38 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="also time independent runs (runs=B, one env each) next to the shared learner",
     )
+    parser.add_argument(
+        "--neural",
+        action="store_true",
+        help="also time the neural training step (q=mlp) and where its time goes",
+    )
+    parser.add_argument(
+        "--neural-only",
+        action="store_true",
+        help="time only the neural training step (no tabular grid, no references)",
+    )
+    parser.add_argument("--neural-batch", default=None, help="B of the neural step (1024)")
+    parser.add_argument("--neural-robots", default=None, help="n of the neural step (8)")
+    parser.add_argument(
+        "--neural-obs",
+        default=",".join(NEURAL_ENV_OPTIONS),
+        help=f"observations of the neural step: {','.join(NEURAL_ENV_OPTIONS)}",
+    )
     args = parser.parse_args(argv)
     preset = QUICK if args.quick else FULL
     for key, value in preset.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
     args.batch, args.robots = _ints(args.batch), _ints(args.robots)
+    args.neural_batch, args.neural_robots = _ints(args.neural_batch), _ints(args.neural_robots)
+    args.neural_obs = [o for o in args.neural_obs.split(",") if o]
+    for o in args.neural_obs:
+        if o not in NEURAL_ENV_OPTIONS:
+            parser.error(f"unknown --neural-obs {o!r}; choose from {list(NEURAL_ENV_OPTIONS)}")
+    args.neural = args.neural or args.neural_only
+    args.tabular = not args.neural_only
+    if args.neural_only:
+        args.no_references = True
     args.envs = [e for e in args.envs.split(",") if e]
     for e in args.envs:
         if e not in ENV_CONFIGS:
@@ -149,6 +187,11 @@ def main(argv=None) -> int:
             "quick": args.quick,
             "compile": args.compile,
             "runs": args.runs,
+            "tabular": args.tabular,
+            "neural": args.neural,
+            "neural_obs": args.neural_obs,
+            "neural_batch": args.neural_batch,
+            "neural_robots": args.neural_robots,
             "device": str(device),
             "argv": sys.argv[1:] if argv is None else list(argv),
         },

@@ -15,9 +15,11 @@ tables is the measured one, or the ratio of two measured ones.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib.util
 import io
 import json
+import math
 import random
 import statistics
 from collections import Counter
@@ -29,10 +31,10 @@ import torch
 import torch._dynamo.utils
 from helpers import place
 
-from dcm_torchrl.benchmark import COMPILED, LEVELS, harness
+from dcm_torchrl.benchmark import COMPILED, LEVELS, NEURAL, harness, neural
 from dcm_torchrl.benchmark.references import PythonMovingTarget, TorchMovingTarget
 from dcm_torchrl.benchmark.report import fmt_rate, fmt_ratio
-from dcm_torchrl.config import ENV_CONFIGS
+from dcm_torchrl.config import ENV_CONFIGS, MLPQConfig
 from dcm_torchrl.envs import MovingTargetEnv, make_env
 from dcm_torchrl.trainer import Trainer
 
@@ -320,6 +322,100 @@ def test_compiled_level_appears_in_the_tables(compiled_run):
     assert "Independent runs" not in md  # no --runs
 
 
+# ------------------------------------------------------------------ the neural step
+@pytest.fixture(scope="module")
+def neural_run(tmp_path_factory):
+    """``--neural-only`` at the smallest size, every observation of ``NEURAL_ENV_OPTIONS``."""
+    out = tmp_path_factory.mktemp("bench") / "neural"
+    backward = torch.Tensor.backward
+    argv = ["--neural-only", "--neural-batch", "64", "--neural-robots", "2", *TINY]
+    run = _run_main([*argv, "--out", str(out)])
+    return {**run, "backward_restored": torch.Tensor.backward is backward}
+
+
+def test_neural_step_is_timed_past_learning_starts_with_its_breakdown(neural_run):
+    assert neural_run["rc"] == 0 and neural_run["backward_restored"]
+    data = neural_run["data"]
+    s = data["settings"]
+    assert s["neural"] and not s["tabular"]
+    assert (s["neural_batch"], s["neural_robots"]) == ([64], [2])
+    assert s["neural_obs"] == list(neural.NEURAL_ENV_OPTIONS)
+    rows = data["results"]
+    assert [(r["impl"], r["env"], r["level"], r["B"], r["n"], r["variant"]) for r in rows] == [
+        (NEURAL, neural.NEURAL_ENV, "train", 64, 2, label) for label in neural.NEURAL_ENV_OPTIONS
+    ]  # no tabular rows, no references
+    assert data["ratios"] == []
+    for r in rows:
+        (t,) = r["times_s"]
+        assert r["iters"] >= 1 and t > 0 and math.isfinite(r["agent_steps_per_s"])
+        assert r["agent_steps_per_s"] == pytest.approx(64 * 2 * r["iters"] / t, rel=1e-12)
+        assert r["env_options"] == neural.NEURAL_ENV_OPTIONS[r["variant"]]
+        assert r["q"] == dataclasses.asdict(MLPQConfig())  # the default MLP
+        # Filled past learning_starts first: every timed step took its gradient step.
+        assert r["fill_steps"] == -(-r["learning_starts"] // 64)
+        assert r["buffer_len"] >= r["learning_starts"] and r["grad_steps_per_step"] == 1
+        b = r["breakdown"]
+        assert [p["part"] for p in b["parts"]] == neural.part_names() and b["steps"] >= 1
+        for p in b["parts"]:
+            assert math.isfinite(p["s_per_step"]) and p["s_per_step"] >= 0, p
+            if p["part"] != neural.OTHER:
+                assert p["s_per_step"] > 0, p
+        calls = {p["part"]: p["calls_per_step"] for p in b["parts"]}
+        assert calls["env step"] == calls["action forward"] == calls["buffer extend"] == 1
+        assert calls["buffer sample"] == calls["loss forward"] == calls["soft update"] == 1
+        assert calls["optimizer step"] == 2  # zero_grad + step
+        assert sum(p["s_per_step"] for p in b["parts"]) == pytest.approx(b["total_s"])
+        assert sum(p["share"] for p in b["parts"]) == pytest.approx(1.0)
+
+
+def test_neural_tables_show_the_measured_numbers(neural_run):
+    data, md = neural_run["data"], neural_run["md"]
+    tables = _tables(md)
+    assert list(tables) == [
+        "Neural training step (`q=mlp`, agent-steps/s, median)",
+        "Where the neural step's time goes (ms per joint step)",
+    ]
+    rows = data["results"]
+    table = tables["Neural training step (`q=mlp`, agent-steps/s, median)"]
+    assert [(t["obs"], t["B"], t["n"]) for t in table] == [(r["variant"], "64", "2") for r in rows]
+    for t, r in zip(table, rows, strict=True):
+        assert t["agent-steps/s"] == fmt_rate(r["agent_steps_per_s"])
+        assert t["ms/step"] == f"{1e3 / r['steps_per_s']:.2f}"
+        assert (t["grad steps/step"], t["batch"]) == ("1", str(MLPQConfig().batch_size))
+    parts = tables["Where the neural step's time goes (ms per joint step)"]
+    assert [p["part"] for p in parts] == [
+        *neural.part_names(),
+        "instrumented step (sum)",
+        "timed step (median, above)",
+    ]
+    for r in rows:
+        column = f"{r['variant']} B=64 n=2 ms"
+        for p in parts[:-2]:
+            entry = neural.part(r["breakdown"], p["part"])
+            assert p[column] == f"{1e3 * entry['s_per_step']:.3f}"
+            assert p["share"] != "" and len(p) == 1 + 2 * len(rows)
+        assert parts[-2][column] == f"{1e3 * r['breakdown']['total_s']:.3f}"
+        assert parts[-1][column] == f"{1e3 / r['steps_per_s']:.3f}"
+
+
+def test_timed_calls_leave_the_trainer_as_it_was():
+    q = MLPQConfig(batch_size=8, learning_starts=8, buffer_size=64)
+    trainer = Trainer(neural.neural_train_config(4, 2, "cpu", q=q))
+    assert neural.fill_buffer(trainer) == 2
+    owners = neural._owners(trainer)
+    instances = {name: o for name, o in owners.items() if name != "tensor"}
+    before = {name: set(vars(o)) for name, o in instances.items()}
+    backward = torch.Tensor.backward
+    b = neural.time_parts(trainer, 3, torch.device("cpu"))
+    assert b["steps"] == 3 and neural.part(b, "loss backward")["calls_per_step"] == 1
+    # The wrappers were instance attributes shadowing the methods, and are gone again.
+    assert {name: set(vars(o)) for name, o in instances.items()} == before
+    for name, o in instances.items():
+        assert not {attr for _, owner, attr in neural.PARTS if owner == name} & vars(o).keys()
+    assert torch.Tensor.backward is backward
+    trainer.train_step()  # and it still trains
+
+
 def test_options_fill_in_from_the_presets():
     quick = bench.parse_args(["--quick"])
     assert (quick.batch, quick.robots, quick.repeats, quick.seconds) == ([1, 1024], [2, 8], 3, 0.12)
@@ -343,6 +439,15 @@ def test_options_fill_in_from_the_presets():
     )
     assert mine.torchrl_batch == [2048]  # none <= 1024: the smallest
     assert bench.parse_args(["--torchrl-batch", "8,16"]).torchrl_batch == [8, 16]
+    for argv in ([], ["--quick"]):
+        args = bench.parse_args(argv)
+        assert not args.neural and args.tabular and not args.no_references
+        assert (args.neural_batch, args.neural_robots) == ([1024], [8])  # the issue's size
+    both = bench.parse_args(["--neural", "--neural-obs", "index"])
+    assert both.neural and both.tabular and not both.no_references and both.neural_obs == ["index"]
+    only = bench.parse_args(["--neural-only", "--neural-batch", "64,128"])
+    assert only.neural and not only.tabular and only.no_references
+    assert only.neural_batch == [64, 128] and only.neural_obs == list(neural.NEURAL_ENV_OPTIONS)
 
 
 @pytest.mark.parametrize(
@@ -351,6 +456,7 @@ def test_options_fill_in_from_the_presets():
         (["--envs", "moving_target,maze"], "unknown env 'maze'"),
         (["--repeats", "0"], "--repeats must be >= 1"),
         (["--seconds", "0"], "--seconds > 0"),
+        (["--neural-obs", "pixels"], "unknown --neural-obs 'pixels'"),
     ],
 )
 def test_bad_options_are_refused(argv, message, capsys):

@@ -116,14 +116,23 @@ def test_the_collector_example_trains_tabular_and_neural_dcm():
 
 
 # ---------------------------------------------------------------------------- network learners
-def _neural(correlation="uniform", *, tau=0.02, learning_starts=256, batch_size=128, seed=1):
+def _neural(
+    correlation="uniform", *, tau=0.02, learning_starts=256, batch_size=128, seed=1, hard=0
+):
     env = MovingTargetEnv(n_robots=2, num_envs=16, grid_size=4, max_steps=100, seed=seed)
     torch.manual_seed(seed)
     net = OneHotMLP(2, env.n_states, 4, depth=1, num_cells=64)
     loss = DCMLoss(net, make_correlation(correlation, 2), gamma=0.9, delay_value=True)
     policy = EpsilonGreedyPolicy(1.0, schedule=Schedule(1.0, 0.05, 700), seeds=[seed])
     learner = NeuralLearner(
-        net, loss, policy, lr=3e-3, batch_size=batch_size, learning_starts=learning_starts, tau=tau
+        net,
+        loss,
+        policy,
+        lr=3e-3,
+        batch_size=batch_size,
+        learning_starts=learning_starts,
+        tau=tau,
+        hard_update_interval=hard,
     )
     return env, learner
 
@@ -177,6 +186,24 @@ def test_target_parameters_move_only_through_the_soft_update():
             strict=True,
         )
     )
+
+
+def test_a_hard_update_copies_the_target_every_k_gradient_steps():
+    """``q.hard_update_interval=3``: TorchRL's HardUpdate; the target stays for two gradient
+    steps and is the online network after the third."""
+    env, learner = _neural(learning_starts=16, batch_size=16, hard=3)
+    loss = learner.loss
+    env.reset()
+    obs, _ = env.observation()
+    batch = tensordict_from_transition(env.step_tensors(torch.zeros_like(obs)), loss.tensor_keys)
+    target = loss.target_q_network_params.clone()
+    for _ in range(2):
+        learner.update(batch)
+        assert (loss.target_q_network_params == target).all()
+    learner.update(batch)
+    assert (loss.target_q_network_params == loss.q_network_params.detach()).all()
+    with pytest.raises(ValueError, match=r"q.hard_update_interval=-1 is not allowed"):
+        config("q=mlp", "q.hard_update_interval=-1")
 
 
 def test_a_network_learns_to_capture_on_a_small_grid():

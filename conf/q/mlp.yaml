@@ -14,4 +14,5 @@ buffer_size: 100000
 learning_starts: 1000
 updates_per_step: 1
 tau: 0.01
+hard_update_interval: 0  # > 0: HardUpdate every this many gradient steps, instead of tau
 double_q: false

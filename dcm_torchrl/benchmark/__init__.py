@@ -4,6 +4,8 @@
   plainly, in raw torch and in plain Python, the yardsticks the package is timed against;
 - :mod:`~dcm_torchrl.benchmark.harness`: the measurements (warm-up, calibration, medians,
   memory peaks), the timed levels of the package and the references, their ratios;
+- :mod:`~dcm_torchrl.benchmark.neural`: the neural training step (``q=mlp``) and where its
+  time goes;
 - :mod:`~dcm_torchrl.benchmark.report`: the markdown tables and the machine line.
 
 The names below are the vocabulary that the harness writes into each result row and the report
@@ -20,5 +22,8 @@ LEVELS = ("env", "act", "train")
 #: The level of ``train`` fused by ``torch.compile`` (``--compile``); the references have no
 #: such level, so it is compared with their ``train``.
 COMPILED = "compiled"
+#: The impl of the neural training step (``--neural``): ``Trainer.train_step()`` with
+#: ``q=mlp`` at level ``train`` (see :mod:`~dcm_torchrl.benchmark.neural`).
+NEURAL = "neural"
 
-__all__ = ["COMPILED", "LEVELS"]
+__all__ = ["COMPILED", "LEVELS", "NEURAL"]

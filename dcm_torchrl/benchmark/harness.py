@@ -282,11 +282,13 @@ def torchrl_robots(robots: list[int]) -> int:
 
 def run_all(args, device: torch.device) -> list[dict]:
     """Every measurement of the grid, in the order printed: the package per env (each ``B``
-    and ``n``, with independent runs next to it), TorchRL's API at the middle ``n``, then the
-    references. Returns the rows."""
+    and ``n``, with independent runs next to it), TorchRL's API at the middle ``n``, the neural
+    step (``args.neural``: each of ``neural_obs``, ``neural_batch``, ``neural_robots``), then
+    the references. ``args.tabular`` False skips the package and TorchRL rows. Returns the
+    rows."""
     results: list[dict] = []
     torchrl_n = torchrl_robots(args.robots)
-    for env_name in args.envs:
+    for env_name in args.envs if getattr(args, "tabular", True) else ():
         for B in args.batch:
             for n in args.robots:
                 bench_package(env_name, B, n, args, device, results)
@@ -294,6 +296,13 @@ def run_all(args, device: torch.device) -> list[dict]:
                     bench_package(env_name, B, n, args, device, results, runs=True)
         for B in args.torchrl_batch:
             bench_torchrl(env_name, B, torchrl_n, args, device, results)
+    if getattr(args, "neural", False):
+        from dcm_torchrl.benchmark.neural import bench_neural  # it imports this module
+
+        for label in args.neural_obs:
+            for B in args.neural_batch:
+                for n in args.neural_robots:
+                    bench_neural(label, B, n, args, device, results)
     if not args.no_references:
         for B in args.batch:
             for n in args.robots:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from dcm_torchrl.benchmark import COMPILED, LEVELS
+from dcm_torchrl.benchmark import COMPILED, LEVELS, NEURAL
 
 
 def fmt_rate(x: float | None) -> str:
@@ -98,15 +98,6 @@ def format_report(data: dict) -> str:
     pkg = [r for r in res if r["impl"] == "package" and r["level"] == "train"]
     levels = LEVELS + ((COMPILED,) if any(r["level"] == COMPILED for r in res) else ())
 
-    out += [
-        "### Package throughput (agent-steps/s, median)",
-        "",
-        "`env`: step_tensors + reset_finished, random actions; `act`: + Q lookup and Boltzmann; "
-        "`train`: Trainer.train_step()"
-        + ("; `compiled`: the same with compile=true" if COMPILED in levels else "")
-        + ". ns/agent-step is of the last level.",
-        "",
-    ]
     rows = []
     for r in pkg:
         k = (r["env"], r["B"], r["n"])
@@ -122,14 +113,22 @@ def format_report(data: dict) -> str:
                 f"{last['peak_mem_mb']:.0f}",
             ]
         )
-    out += [
-        _table(
-            ["env", "B", "n", *levels, "ns/agent-step", "peak MB"],
-            rows,
-            "lrr" + "r" * (len(levels) + 2),
-        ),
-        "",
-    ]
+    if rows:  # none with --neural-only
+        out += [
+            "### Package throughput (agent-steps/s, median)",
+            "",
+            "`env`: step_tensors + reset_finished, random actions; `act`: + Q lookup and "
+            "Boltzmann; `train`: Trainer.train_step()"
+            + ("; `compiled`: the same with compile=true" if COMPILED in levels else "")
+            + ". ns/agent-step is of the last level.",
+            "",
+            _table(
+                ["env", "B", "n", *levels, "ns/agent-step", "peak MB"],
+                rows,
+                "lrr" + "r" * (len(levels) + 2),
+            ),
+            "",
+        ]
 
     raw_rows = []
     for r in pkg:
@@ -289,4 +288,68 @@ def format_report(data: dict) -> str:
             ),
             "",
         ]
+    out += _neural_tables(res)
     return "\n".join(out)
+
+
+#: The columns of the neural step's table.
+NEURAL_HEADER = "env | obs | B | n | agent-steps/s | ms/step | grad steps/step | batch | peak MB"
+
+
+def _neural_tables(res: list[dict]) -> list[str]:
+    """The neural step's throughput and where its time goes (``--neural``), if measured."""
+    rows = [r for r in res if r["impl"] == NEURAL]
+    if not rows:
+        return []
+    out = [
+        "### Neural training step (`q=mlp`, agent-steps/s, median)",
+        "",
+        "Trainer.train_step() with the default MLP (`MLPQConfig()`), DCM, Boltzmann, the "
+        "replay buffer past `learning_starts`: every step stores B transitions and takes "
+        "`updates_per_step` Adam steps on minibatches of `batch_size`.",
+        "",
+        _table(
+            NEURAL_HEADER.split(" | "),
+            [
+                [
+                    r["env"],
+                    r["variant"],
+                    str(r["B"]),
+                    str(r["n"]),
+                    fmt_rate(r["agent_steps_per_s"]),
+                    f"{1e3 / r['steps_per_s']:.2f}",
+                    f"{r['grad_steps_per_step']:.3g}",
+                    str(r["q"]["batch_size"]),
+                    f"{r['peak_mem_mb']:.0f}",
+                ]
+                for r in rows
+            ],
+            "llrrrrrrr",
+        ),
+        "",
+    ]
+    parts = list(dict.fromkeys(p["part"] for r in rows for p in r["breakdown"]["parts"]))
+    header, cells = ["part"], [[p] for p in parts]
+    total_timed = ["timed step (median, above)"]
+    total_inst = ["instrumented step (sum)"]
+    for r in rows:
+        header += [f"{r['variant']} B={r['B']} n={r['n']} ms", "share"]
+        b = r["breakdown"]
+        mine = {p["part"]: p for p in b["parts"]}
+        for p, line in zip(parts, cells, strict=True):
+            v = mine.get(p)
+            line += [f"{1e3 * v['s_per_step']:.3f}", f"{100 * v['share']:.1f}%"] if v else ["-"] * 2
+        total_inst += [f"{1e3 * b['total_s']:.3f}", "100%"]
+        total_timed += [f"{1e3 / r['steps_per_s']:.3f}", ""]
+    out += [
+        "### Where the neural step's time goes (ms per joint step)",
+        "",
+        "A timer around each real call of the step (its own time, without the timed calls "
+        "inside it), over as many further steps as one timed repetition; `other` is the rest "
+        "(the learner's Transition -> TensorDict, Python glue). Share: of the instrumented "
+        "step.",
+        "",
+        _table(header, [*cells, total_inst, total_timed], "l" + "r" * (2 * len(rows))),
+        "",
+    ]
+    return out
