@@ -40,3 +40,7 @@ def test_quick_study_writes_its_report(tmp_path):
     data = json.loads((report / "figures" / "neural" / "neural_study.json").read_text())
     assert {tuple(r["key"][3:]) for r in data["moving"]} == {("dcm", "mlp"), ("dcm", "table")}
     assert all(r["seeds"] == [5, 6] for rows in data.values() for r in rows)
+    # --report-only rewrites the report from the same runs, training nothing
+    assert ns.main(["--quick", "--report-only", "--runs", str(tmp_path / "runs")]) == 0
+    assert "--report-only" in (report / "neural_study.md").read_text()
+    assert json.loads((report / "figures" / "neural" / "neural_study.json").read_text()) == data

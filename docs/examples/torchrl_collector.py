@@ -39,6 +39,17 @@ def greedy_captures(learner, encoding: str, seed: int = 100) -> float:
     return result["captures_per_1000_steps"]
 
 
+def collector(env, policy, batches: int) -> Collector:
+    """TorchRL's Collector: ``batches`` batches of ``[B, T]`` transitions."""
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=B * T,
+        total_frames=B * T * batches,
+        auto_register_policy_transforms=False,
+    )
+
+
 def train_tabular(batches: int = 25, seed: int = 0):
     """Tabular DCM (Boltzmann T = 1): Collector -> replay buffer -> the exact tabular step.
 
@@ -50,19 +61,13 @@ def train_tabular(batches: int = 25, seed: int = 0):
     env = make_env("index", seed)
     learner = build_learner(DCMConfig(alpha=0.1), env, seed=seed)
     policy = TensorDictSequential(q_value_module(learner.q_table), learner.policy)
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=B * T,
-        total_frames=B * T * batches,
-        auto_register_policy_transforms=False,
-    )
+    data = collector(env, policy, batches)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000), batch_size=256)
-    for batch in collector:  # [B, T]
+    for batch in data:  # [B, T]
         buffer.extend(batch.reshape(-1))
         for _ in range(T):
             learner.update(buffer.sample())  # [256] transitions
-    collector.shutdown()
+    data.shutdown()
     return learner
 
 
@@ -73,16 +78,10 @@ def train_neural(batches: int = 25, seed: int = 0):
     q = MLPQConfig(learning_starts=B * T, batch_size=128, updates_per_step=T)
     learner = build_learner(DCMConfig(), env, seed=seed, q=q)
     policy = TensorDictSequential(q_value_module(learner.q_network), learner.policy)
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=B * T,
-        total_frames=B * T * batches,
-        auto_register_policy_transforms=False,
-    )
-    for batch in collector:  # [B, T]
+    data = collector(env, policy, batches)
+    for batch in data:  # [B, T]
         learner.update(batch.reshape(-1))
-    collector.shutdown()
+    data.shutdown()
     return learner
 
 
