@@ -23,10 +23,16 @@ from typing import Any
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf, open_dict, read_write
+from omegaconf import DictConfig, open_dict, read_write
 
 from dcm_torchrl.algorithms import ALGORITHMS, Q_FUNCTIONS, QFunction
-from dcm_torchrl.config import ENV_CONFIGS, AnalyzeConfig, NeuralQConfig, TrainConfig
+from dcm_torchrl.config import (
+    ENV_CONFIGS,
+    AnalyzeConfig,
+    NeuralQConfig,
+    TrainConfig,
+    validated,
+)
 
 #: The repository's ``conf/`` directory (the package is used from a checkout: ``pip install -e .``).
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
@@ -99,5 +105,5 @@ def compose_config(
     cfg = copy.deepcopy(full)
     with read_write(cfg), open_dict(cfg):
         del cfg["hydra"]
-    config = OmegaConf.to_object(cfg) if validate else None
+    config = validated(cfg) if validate else None
     return ComposedConfig(cfg, config, run_dir, env_label, variant)

@@ -11,10 +11,12 @@ place that says what is allowed: the losses, updates and analysis take their val
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from omegaconf import MISSING
+import torch
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from dcm_torchrl.checks import check as _check
 from dcm_torchrl.checks import check_at_least as _check_at_least
@@ -256,6 +258,8 @@ class TrainConfig:
     def __post_init__(self):
         for key in ("robots", "num_envs", "runs", "total_steps", "log_interval"):
             _check_at_least(key, getattr(self, key), 1)
+        _check_at_least("seed", self.seed, 0)
+        _check_device(self.device)
         _check_choice("log_runs", self.log_runs, ("separate", "aggregate"))
         _check_choice("exists", self.exists, ("overwrite", "error"))
         for key in ("eval_interval", "eval_steps", "eval_envs"):
@@ -308,6 +312,54 @@ class AnalyzeConfig:
         for key, low in (("robots", 1), ("samples", 1), ("grid_size", 1), ("empirical_steps", 0)):
             value = getattr(self, key)
             _check_at_least(key, value, low)
+
+
+def _check_device(device: str) -> None:
+    """``device`` names a torch device that this machine has."""
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(
+            f"device={device!r} is not a torch device; use cpu, cuda, cuda:<index>, mps, ..."
+        ) from None
+    if parsed.type == "cuda":
+        _check(
+            torch.cuda.is_available(),
+            f"device={device} is not available here: torch.cuda.is_available() is False",
+        )
+        _check(
+            parsed.index is None or parsed.index < torch.cuda.device_count(),
+            f"device={device} is not available here: {torch.cuda.device_count()} CUDA device(s)",
+        )
+
+
+def _config_problems(node: DictConfig, obj, prefix: str = "") -> list[str]:
+    """What the dataclasses cannot see for themselves: keys no schema declares (added with
+    Hydra's ``+key=value``, which a typo's error message suggests) and non-finite numbers."""
+    problems = []
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key in node:
+        name = f"{prefix}{key}"
+        if key not in names:
+            problems.append(
+                f"{name} is not a key of {type(obj).__name__}; the keys are {sorted(names)}"
+            )
+            continue
+        value = getattr(obj, key)
+        if dataclasses.is_dataclass(value) and isinstance(node[key], DictConfig):
+            problems += _config_problems(node[key], value, f"{name}.")
+        elif isinstance(value, float) and not math.isfinite(value):
+            problems.append(f"{name}={value} is not allowed; it must be a finite number")
+    return problems
+
+
+def validated(cfg: DictConfig):
+    """The dataclasses of a composed config (their ``__post_init__`` checks every value), once
+    no key is unknown and no number is non-finite; ``ValueError`` naming each problem."""
+    config = OmegaConf.to_object(cfg)
+    problems = _config_problems(cfg, config)
+    _check(not problems, "; ".join(problems))
+    return config
 
 
 #: Registry: env config name -> schema (each environment class names its own config).

@@ -16,6 +16,8 @@ methods.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -178,7 +180,7 @@ class RunSampler(Sampler):
     Why not TorchRL's ``RandomSampler``: it draws from torch's global generator, so a run's
     minibatches would depend on what else runs in the process. Here run ``r``'s indices come
     from a stream keyed by its seed (:mod:`dcm_torchrl.rng`), the same wherever the run sits in
-    a batch of runs, and the sampler's state (the clock) is saved with the learner. For
+    a batch of runs; its state (the clock) is :meth:`state_dict`, for a checkpoint to keep. For
     ``R > 1`` the storage holds ``[capacity, R]`` (row ``t E + e``: environment ``e`` of every
     run at step ``t``) and a sample is ``[R, batch]``, each row from its own run.
     """
@@ -247,7 +249,7 @@ class NeuralLearner(Learner):
         loss: MultiRobotTDLoss,
         policy: _ActionSelector,
         *,
-        seeds: list[int] = (0,),
+        seeds: Sequence[int] = (0,),
         lr: float = 1e-3,
         batch_size: int = 256,
         buffer_size: int = 100_000,

@@ -8,7 +8,10 @@ apart (e.g. ``dcm[algo.waiting=learn]``); the seeds of a group are its samples.
 from __future__ import annotations
 
 import json
+import math
+import sys
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,15 +37,40 @@ class RunGroup:
     finals: list[float] = field(default_factory=list)  # one per seed: mean of the curve's tail
     means: list[float] = field(default_factory=list)  # one per seed: mean of the whole curve
     seeds: list[int] = field(default_factory=list)
+    diverged: list[str] = field(default_factory=list)  # run dirs left out: non-finite curves
 
 
-def find_summaries(paths) -> list[dict]:
-    """Every ``summary.json`` under ``paths`` (files or directories), with its directory."""
-    found = []
+#: The keys a ``summary.json`` must have to be compared.
+SUMMARY_KEYS = ("env", "robots", "algo", "seed", "history", "success_metric")
+
+
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def find_summaries(paths, warn: Callable[[str], None] = _warn) -> list[dict]:
+    """Every ``summary.json`` under ``paths`` (files or directories), with its directory.
+
+    A file reached through two paths (``S`` and ``S/moving_target``) counts once: duplicates
+    would count a seed twice and narrow the intervals. A file that cannot be read (empty,
+    truncated, not a summary) is skipped with a ``warn`` line naming it, and the rest is read.
+    """
+    found, seen = [], set()
     for path in map(Path, paths):
         files = [path] if path.is_file() else sorted(path.rglob("summary.json"))
         for f in files:
-            summary = json.loads(f.read_text())
+            real = f.resolve()
+            if real in seen:
+                continue
+            seen.add(real)
+            try:
+                summary = json.loads(f.read_text())
+                missing = [k for k in SUMMARY_KEYS if k not in summary]
+                if missing:
+                    raise ValueError(f"not a run summary (no {', '.join(missing)})")
+            except (OSError, ValueError) as err:  # JSONDecodeError is a ValueError
+                warn(f"skipping {f}: {err}")
+                continue
             summary["run_dir"] = str(f.parent)
             found.append(summary)
     return found
@@ -75,6 +103,9 @@ def group_runs(
                 f"runs of {key} log at different steps; compare runs of the same length"
             )
         g.steps = history["step"]
+        if s.get("diverged_at") is not None or not all(map(math.isfinite, curve)):
+            g.diverged.append(s["run_dir"])  # kept out of the statistics, counted in the row
+            continue
         g.curves.append(curve)
         g.finals.append(final_value(curve, final_fraction))
         g.means.append(sum(curve) / len(curve))
@@ -85,6 +116,15 @@ def group_runs(
 def table_rows(groups: list[RunGroup]) -> list[dict]:
     rows = []
     for g in groups:
+        if not g.finals:  # every run of the group diverged: a row that says so, no statistics
+            nan = float("nan")
+            rows.append(
+                {"env": g.env, "robots": g.robots, "label": g.label, "seeds": 0,
+                 "diverged": len(g.diverged), "metric": g.metric, "iqm": nan, "ci_low": nan,
+                 "ci_high": nan, "mean": nan, "std": nan, "run_iqm": nan, "run_ci_low": nan,
+                 "run_ci_high": nan}
+            )  # fmt: skip
+            continue
         finals = torch.tensor(g.finals, dtype=torch.float64)
         point, low, high = stratified_bootstrap_ci(finals)
         run_point, run_low, run_high = stratified_bootstrap_ci(
@@ -96,6 +136,7 @@ def table_rows(groups: list[RunGroup]) -> list[dict]:
                 "robots": g.robots,
                 "label": g.label,
                 "seeds": len(g.finals),
+                "diverged": len(g.diverged),
                 "metric": g.metric,
                 "iqm": point,
                 "ci_low": low,
@@ -117,8 +158,9 @@ def format_table(rows: list[dict]) -> str:
         "|---|---:|---|---:|---|---|---|",
     ]
     for r in rows:
+        seeds = f"{r['seeds']} (+{r['diverged']} diverged)" if r.get("diverged") else r["seeds"]
         lines.append(
-            f"| {r['env']} | {r['robots']} | {r['label']} | {r['seeds']} | "
+            f"| {r['env']} | {r['robots']} | {r['label']} | {seeds} | "
             f"{r['iqm']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r['mean']:.1f} ± {r['std']:.1f} | "
             f"{r['run_iqm']:.1f} [{r['run_ci_low']:.1f}, {r['run_ci_high']:.1f}] |"
         )
@@ -129,8 +171,9 @@ def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:
     """Learning curves, one panel per (env, robots), mean over seeds with a 95 % bootstrap band."""
     panels = defaultdict(list)
     for g in groups:
-        panels[(g.env, g.robots)].append(g)
-    keys = sorted(panels)
+        if g.curves:  # a group whose runs all diverged has nothing to draw
+            panels[(g.env, g.robots)].append(g)
+    keys = sorted(panels) or [("no finite runs", 0)]
     fig, axes = new_figure(
         1, len(keys), figsize=(max(7, 5 * len(keys)), 3.8), squeeze=False, sharey=False
     )

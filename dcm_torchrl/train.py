@@ -6,7 +6,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from dcm_torchrl.compose import CONFIG_DIR, register_configs  # CONFIG_DIR: re-exported here
 
@@ -22,9 +22,10 @@ register_configs()
 
 def run(cfg: DictConfig) -> dict:
     """Validates the composed config, trains, and returns the run summary."""
+    from dcm_torchrl.config import validated
     from dcm_torchrl.trainer import Trainer
 
-    config = OmegaConf.to_object(cfg)  # dataclasses: __post_init__ validates every value
+    config = validated(cfg)  # dataclasses: __post_init__ validates every value, no unknown key
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
     return Trainer(config).train(

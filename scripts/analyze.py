@@ -18,10 +18,11 @@ import sys
 from pathlib import Path
 
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from dcm_torchrl import analysis
 from dcm_torchrl.analysis import plots
+from dcm_torchrl.config import validated
 from dcm_torchrl.io import write_json, write_text
 from dcm_torchrl.train import CONFIG_DIR  # also registers the schemas (analyze_schema included)
 
@@ -32,7 +33,7 @@ def _slug(text: str) -> str:
 
 def run(cfg: DictConfig) -> Path:
     """Validates the composed config, analyses, prints the report; returns the output directory."""
-    config = OmegaConf.to_object(cfg)  # dataclasses: __post_init__ validates every value
+    config = validated(cfg)  # dataclasses: __post_init__ validates every value
     algo, n = config.algo, config.robots
     analysis.theory_of(algo)  # refuses an algorithm with no update to analyse (algo=reference)
     options = {

@@ -64,3 +64,44 @@ def test_stratified_bootstrap_resamples_within_tasks():
     assert point == low == high == pytest.approx(3.0)
     point, low, high = stratified_bootstrap_ci(torch.arange(20.0), reps=4000)
     assert low < point < high and point == pytest.approx(iqm(torch.arange(20.0)).item())
+
+
+def _summary(seed: int, curve: list, diverged_at=None) -> dict:
+    return {
+        "env": "moving_target",
+        "robots": 2,
+        "algo": "dcm",
+        "label": "dcm",
+        "seed": seed,
+        "completed": True,
+        "diverged_at": diverged_at,
+        "success_metric": "captures_per_1000_steps",
+        "history": {"step": [100, 200, 300], "captures_per_1000_steps": curve},
+    }
+
+
+def test_compare_counts_each_run_once_and_skips_what_it_cannot_use(tmp_path, capsys):
+    """Issue 12, item 6: overlapping paths count a run once; an empty or broken summary.json is
+    named and skipped, the report goes on; a diverged (NaN) run is counted apart, not averaged."""
+    sweep = tmp_path / "sweep"
+    for seed in range(3):
+        run = sweep / "moving_target" / "robots_2" / "dcm" / f"seed_{seed}"
+        run.mkdir(parents=True)
+        (run / "summary.json").write_text(json.dumps(_summary(seed, [1.0, 2.0, 3.0 + seed])))
+    diverged = sweep / "moving_target" / "robots_2" / "dcm" / "seed_3"
+    diverged.mkdir()
+    (diverged / "summary.json").write_text(json.dumps(_summary(3, [1.0, None, None], 150)))
+    (sweep / "empty").mkdir()
+    (sweep / "empty" / "summary.json").write_text("")
+    (sweep / "foreign").mkdir()
+    (sweep / "foreign" / "summary.json").write_text('{"hello": 1}')
+    capsys.readouterr()
+    paths = [str(sweep), str(sweep / "moving_target"), "--out", str(tmp_path / "cmp")]
+    assert load_script("compare").main(paths) == 0
+    captured = capsys.readouterr()
+    assert "| moving_target | 2 | dcm | 3 (+1 diverged) |" in captured.out
+    assert f"skipping {sweep / 'empty' / 'summary.json'}" in captured.err
+    assert f"skipping {sweep / 'foreign' / 'summary.json'}: not a run summary" in captured.err
+    (row,) = json.loads((tmp_path / "cmp" / "table.json").read_text())
+    assert (row["seeds"], row["diverged"]) == (3, 1)
+    assert row["mean"] == pytest.approx(sum(final_value([1.0, 2.0, 3.0 + s]) for s in range(3)) / 3)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -227,3 +228,32 @@ def test_box_pushing_comes_with_its_tuned_preset_and_the_paper_preset_restores_t
     # The moving target keeps the paper's settings.
     mt = load()
     assert (mt.algo.alpha, mt.algo.exploration, mt.robots) == (0.9, "boltzmann", 8)
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["+algo.alpah=0.01"], "algo.alpah is not a key of DCMConfig; the keys are ['alpha'"),
+        (["q=mlp", "+q.cells=8"], "q.cells is not a key of MLPQConfig"),
+        (["+envs=1"], "envs is not a key of TrainConfig"),
+        (["algo.init_q=nan"], "algo.init_q=nan is not allowed; it must be a finite number"),
+        (["env.step_reward=-inf"], "env.step_reward=-inf is not allowed; it must be a finite"),
+        (["seed=-1"], "seed=-1 is not allowed; it must be >= 0"),
+        (["device=foo"], "device='foo' is not a torch device"),
+    ],
+)
+def test_what_the_schemas_alone_let_through_is_refused(overrides, message):
+    """Issue 12, item 8: a key no schema declares (Hydra's `+key=` adds it), a non-finite
+    number, a negative seed and an unknown device fail before training, naming the key."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        compose_config(overrides)
+
+
+def test_cuda_is_refused_by_name_where_there_is_none():
+    import torch
+
+    if torch.cuda.is_available():  # a GPU machine: the same config composes
+        assert compose_config(["device=cuda"]).config.device == "cuda"
+    else:
+        with pytest.raises(ValueError, match=r"device=cuda is not available here"):
+            compose_config(["device=cuda"])
