@@ -37,7 +37,7 @@ class RunGroup:
     finals: list[float] = field(default_factory=list)  # one per seed: mean of the curve's tail
     means: list[float] = field(default_factory=list)  # one per seed: mean of the whole curve
     seeds: list[int] = field(default_factory=list)
-    diverged: list[str] = field(default_factory=list)  # run dirs left out: non-finite curves
+    diverged: list[str] = field(default_factory=list)  # run dirs left out: diverged runs
 
 
 #: The keys a ``summary.json`` must have to be compared.
@@ -103,8 +103,10 @@ def group_runs(
                 f"runs of {key} log at different steps; compare runs of the same length"
             )
         g.steps = history["step"]
-        if s.get("diverged_at") is not None or not all(map(math.isfinite, curve)):
-            g.diverged.append(s["run_dir"])  # kept out of the statistics, counted in the row
+        if s.get("diverged_at") is not None or any(map(math.isinf, curve)):
+            # Kept out of the statistics, counted in the row. (A NaN point alone is no sign of
+            # divergence: a dQ window without updates is NaN by design.)
+            g.diverged.append(s["run_dir"])
             continue
         g.curves.append(curve)
         g.finals.append(final_value(curve, final_fraction))
