@@ -11,6 +11,8 @@ one format.
 
 from __future__ import annotations
 
+import contextlib
+import os
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -37,6 +39,43 @@ def prepare_run_dir(run_dir: Path, exists: str) -> None:
         )
     for f in old:
         f.unlink()
+
+
+#: The lock file a training holds in each run directory it writes.
+LOCK_FILE = ".lock"
+
+
+@contextlib.contextmanager
+def locked_run_dir(run_dir: Path):
+    """Holds ``run_dir``'s lock (``fcntl.flock``) for the block; another training writing the
+    same directory (another process, or the same one) is refused at once with
+    ``RuntimeError``, instead of both finishing with a mixed result.
+
+    The kernel releases the lock when the process ends, however it ends, so a killed run never
+    leaves a stale lock behind. (Where ``fcntl`` does not exist, on Windows, nothing is locked.)
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
+            raise RuntimeError(
+                f"run directory {run_dir} is being written by another training ({holder}); "
+                "wait for it to finish or choose another hydra.run.dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
 
 
 def run_dirs(run_dir: Path, cfg: TrainConfig) -> list[Path]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import hydra
@@ -37,7 +38,18 @@ def run(cfg: DictConfig) -> dict:
 
 @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> float:
-    summary = run(cfg)
+    from dcm_torchrl.signals import Interrupted
+
+    try:
+        summary = run(cfg)
+    except Interrupted as stop:  # SIGINT, SIGTERM, SIGHUP: the run's files are written
+        where = ", ".join(str(d) for d in stop.run_dirs[:2]) + (" ..." * (len(stop.run_dirs) > 2))
+        print(
+            f"interrupted by {stop.name} at step {stop.step} of {cfg.total_steps}; the run so far "
+            f"(summary.json with interrupted=true, tables, TensorBoard events) is in {where}",
+            file=sys.stderr,
+        )
+        sys.exit(stop.exit_code)
     # Returned so that Hydra sweepers (e.g. Optuna) can optimise the final success rate.
     return summary["final"][summary["success_metric"]]
 

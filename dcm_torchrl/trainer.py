@@ -21,7 +21,9 @@ resolved ``config.yaml``; all are written atomically, and Ctrl-C still writes th
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
 import time
 import warnings
 from dataclasses import asdict
@@ -38,12 +40,14 @@ from dcm_torchrl.logging import ScalarWriter
 from dcm_torchrl.metrics import TrainingMetrics, success_metric
 from dcm_torchrl.rundir import (
     aggregate_summary,
+    locked_run_dir,
     prepare_run_dir,
     run_dirs,
     run_summary,
     write_config,
     write_results,
 )
+from dcm_torchrl.signals import Interrupted, stop_on_signals
 from dcm_torchrl.stats import mean_std_by_key
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
@@ -168,13 +172,25 @@ class Trainer:
         run_dir = Path(run_dir) if run_dir is not None else None
         separate = cfg.log_runs == "separate" or self.n_runs == 1
         dirs = (run_dirs(run_dir, cfg) if separate else [run_dir]) if run_dir is not None else []
+        with contextlib.ExitStack() as held, stop_on_signals():
+            for d in dirs:  # a second training into the same directory is refused
+                held.enter_context(locked_run_dir(d))
+            interrupted = self._train(dirs, separate, variant)
+        if interrupted is not None:
+            interrupted.step, interrupted.run_dirs = self.step_count, dirs
+            raise interrupted
+        return self.summaries[0]
+
+    def _train(self, dirs: list[Path], separate: bool, variant: str) -> Interrupted | None:
+        """The loop and the final writes; returns how it was stopped early, if it was."""
+        cfg = self.cfg
         writers = []
         for r, d in enumerate(dirs):
             prepare_run_dir(d, cfg.exists)
             write_config(d, self._config_dict(r if separate else None))
             writers.append(ScalarWriter(d))
         progress = _progress_bar(cfg.total_steps, cfg.progress)
-        interrupted = False
+        interrupted = None
         start = window_start = time.perf_counter()
         window_start_steps = self._window_steps
         try:
@@ -193,13 +209,14 @@ class Trainer:
                     window_start, window_start_steps = time.perf_counter(), self._window_steps
                 elif progress is not None and self.step_count % 100 == 0:
                     progress.update(100)
-        except KeyboardInterrupt:
-            interrupted = True
+        except KeyboardInterrupt as stop:  # Ctrl-C, SIGTERM, SIGHUP: write what there is
+            interrupted = stop if isinstance(stop, Interrupted) else Interrupted(signal.SIGINT)
         finally:
             if progress is not None:
                 progress.close()
             wall = time.perf_counter() - start
-            per_run = [self._summary(wall, interrupted, variant, r) for r in range(self.n_runs)]
+            stopped = interrupted is not None
+            per_run = [self._summary(wall, stopped, variant, r) for r in range(self.n_runs)]
             if separate:
                 self.summaries = per_run
             else:
@@ -209,9 +226,7 @@ class Trainer:
                 writers[r].close()
                 state = self.learner.run_state(r if separate else None)
                 write_results(d, state, self.summaries[r])
-        if interrupted:
-            raise KeyboardInterrupt
-        return self.summaries[0]
+        return interrupted
 
     # ------------------------------------------------------------------ evaluation
     def reference_evaluation(self, run: int = 0) -> dict[str, float]:

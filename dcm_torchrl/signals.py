@@ -1,0 +1,68 @@
+"""Stopping a run cleanly on SIGINT, SIGTERM and SIGHUP.
+
+Why all three: ``timeout``, SLURM and docker stop a process with SIGTERM, a closed terminal sends
+SIGHUP, and Python turns only SIGINT into an exception; the others kill the process before it
+writes anything. And why a handler for SIGINT too: Python's own raises ``KeyboardInterrupt``
+again on a second Ctrl-C, in the middle of the files the first one is writing.
+
+Inside :func:`stop_on_signals` the first of these signals raises :class:`Interrupted` (a
+``KeyboardInterrupt``, so code that already handles Ctrl-C handles the others the same way);
+any further one is ignored until the block ends, so the run's files are finished, and after a
+SIGTERM or SIGHUP also afterwards (the process is on its way out). Off the main thread (where
+Python cannot install handlers) it changes nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+#: The signals that stop a run with its results written.
+STOP_SIGNALS = tuple(
+    getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, name)
+)
+
+
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by ``signum``; the exit status a shell expects is ``128 + signum``."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+        self.step: int | None = None  # the training step it stopped at (set by the trainer)
+        self.run_dirs: list = []  # where the run's files were written
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+@contextlib.contextmanager
+def stop_on_signals():
+    """Within the block, the first stop signal raises :class:`Interrupted`; later ones are
+    ignored (see the module docstring)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+
+    def handler(signum, frame):
+        if not received:
+            received.append(signum)
+            raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            # After SIGTERM or SIGHUP the process is on its way out: a repeated request must not
+            # kill it before it reports (exit status 128 + signum). Ctrl-C gets its handler back,
+            # so that an interactive session can interrupt its next run.
+            stopping = received and received[0] != signal.SIGINT and s != signal.SIGINT
+            signal.signal(s, signal.SIG_IGN if stopping else h)
