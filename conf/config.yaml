@@ -28,12 +28,14 @@ exists: overwrite
 
 # Run layout: runs/<env config>/robots_<n>/<algo>/[<other overrides>/]seed_<k>/, so that
 # `tensorboard --logdir runs` overlays runs and variants (e.g. algo.waiting=learn) never collide.
+# The last level (dcm_run_leaf) is seed_<k>, or aggregate_seeds_<k>-<k+R-1> for
+# runs=R log_runs=aggregate: an aggregate never writes over a seed's own run.
 hydra:
   run:
-    dir: runs/${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
+    dir: runs/${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/${dcm_run_leaf:${seed},${runs},${log_runs}}
   sweep:
     dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/seed_${seed}
+    subdir: ${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/${dcm_run_leaf:${seed},${runs},${log_runs}}
   job:
     chdir: false
     config:

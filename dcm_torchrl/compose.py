@@ -23,7 +23,7 @@ from typing import Any
 from hydra import compose, initialize_config_dir
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, open_dict, read_write
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from dcm_torchrl.algorithms import ALGORITHMS, Q_FUNCTIONS, QFunction
 from dcm_torchrl.config import (
@@ -38,13 +38,23 @@ from dcm_torchrl.config import (
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "conf")
 
 
+def run_leaf(seed: int, runs: int, log_runs: str) -> str:
+    """The last level of a run directory: ``seed_<k>``, or ``aggregate_seeds_<k>-<k+R-1>`` for
+    ``runs=R log_runs=aggregate``, so that an aggregate never replaces a seed's own run."""
+    if int(runs) > 1 and log_runs == "aggregate":
+        return f"aggregate_seeds_{seed}-{int(seed) + int(runs) - 1}"
+    return f"seed_{seed}"
+
+
 def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
 
     ``conf/*.yaml`` start from them (``defaults: [<name>_schema, _self_]``): the run
     (``train_schema``), the theory tool (``analyze_schema``), each env's config, each entry
-    of the algorithm registry and each Q function (``q=table|mlp``).
+    of the algorithm registry and each Q function (``q=table|mlp``). It also registers the
+    ``dcm_run_leaf`` resolver that ``conf/config.yaml``'s run directories use.
     """
+    OmegaConf.register_new_resolver("dcm_run_leaf", run_leaf, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="analyze_schema", node=AnalyzeConfig)

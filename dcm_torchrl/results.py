@@ -77,11 +77,23 @@ def find_summaries(paths, warn: Callable[[str], None] = _warn) -> list[dict]:
 
 
 def group_runs(
-    summaries: list[dict], metric: str | None = None, final_fraction: float = FINAL_FRACTION
+    summaries: list[dict],
+    metric: str | None = None,
+    final_fraction: float = FINAL_FRACTION,
+    warn: Callable[[str], None] = _warn,
 ) -> list[RunGroup]:
+    """Completed runs grouped by ``(env, robots, label)``; an aggregate of several runs
+    (``log_runs=aggregate``: its curves are means already) is left out, with a ``warn`` line,
+    so that it is not counted as one more seed."""
     groups: dict[tuple, RunGroup] = {}
     for s in summaries:
         if not s.get("completed", False):
+            continue
+        if "run_seeds" in s:
+            warn(
+                f"skipping {s['run_dir']}: an aggregate of {len(s['run_seeds'])} runs, not one "
+                "seed (train with log_runs=separate to compare seeds)"
+            )
             continue
         key_metric = metric or s["success_metric"]
         history = s["history"]

@@ -105,3 +105,23 @@ def test_compare_counts_each_run_once_and_skips_what_it_cannot_use(tmp_path, cap
     (row,) = json.loads((tmp_path / "cmp" / "table.json").read_text())
     assert (row["seeds"], row["diverged"]) == (3, 1)
     assert row["mean"] == pytest.approx(sum(final_value([1.0, 2.0, 3.0 + s]) for s in range(3)) / 3)
+
+
+def test_an_aggregate_has_its_own_directory_and_is_not_counted_as_a_seed(
+    tmp_path, train_py, capsys
+):
+    """Issue 12, item 5: ``runs=2 log_runs=aggregate`` writes ``aggregate_seeds_0-1``, not into
+    ``seed_0`` (a seed's own run stays), and compare.py leaves it out with a warning."""
+    common = ["robots=2", "num_envs=2", "total_steps=40", "log_interval=20", "eval_interval=0"]
+    train_py(*common, "progress=false", cwd=tmp_path)
+    train_py(*common, "runs=2", "log_runs=aggregate", "progress=false", cwd=tmp_path)
+    base = tmp_path / "runs" / "moving_target" / "robots_2" / "dcm" / "num_envs=2,total_steps=40"
+    assert sorted(p.name for p in base.iterdir()) == ["aggregate_seeds_0-1", "seed_0"]
+    assert "run_seeds" not in json.loads((base / "seed_0" / "summary.json").read_text())
+    aggregate = json.loads((base / "aggregate_seeds_0-1" / "summary.json").read_text())
+    assert aggregate["run_seeds"] == [0, 1]
+    capsys.readouterr()
+    assert load_script("compare").main([str(tmp_path / "runs"), "--out", str(tmp_path / "c")]) == 0
+    captured = capsys.readouterr()
+    assert "| moving_target | 2 | dcm[num_envs=2,total_steps=40] | 1 |" in captured.out
+    assert "aggregate_seeds_0-1: an aggregate of 2 runs, not one seed" in captured.err
