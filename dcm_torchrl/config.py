@@ -249,6 +249,8 @@ class TrainConfig:
     eval_envs: int = 16  # environments of the evaluation env
     progress: bool = True  # show a progress bar
     exists: str = "overwrite"  # an existing run directory: overwrite | error
+    # stop: end the run (files written, exit status 3) once every run's Q is not finite | continue
+    on_divergence: str = "stop"
 
     @property
     def run_seeds(self) -> list[int]:
@@ -262,6 +264,7 @@ class TrainConfig:
         _check_device(self.device)
         _check_choice("log_runs", self.log_runs, ("separate", "aggregate"))
         _check_choice("exists", self.exists, ("overwrite", "error"))
+        _check_choice("on_divergence", self.on_divergence, ("stop", "continue"))
         for key in ("eval_interval", "eval_steps", "eval_envs"):
             value = getattr(self, key)
             minimum = 0 if key == "eval_interval" else 1

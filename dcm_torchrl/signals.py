@@ -1,4 +1,4 @@
-"""Stopping a run cleanly on SIGINT, SIGTERM and SIGHUP.
+"""Stopping a run cleanly: on SIGINT, SIGTERM and SIGHUP, and when its update diverges.
 
 Why all three: ``timeout``, SLURM and docker stop a process with SIGTERM, a closed terminal sends
 SIGHUP, and Python turns only SIGINT into an exception; the others kill the process before it
@@ -66,3 +66,15 @@ def stop_on_signals():
             # so that an interactive session can interrupt its next run.
             stopping = received and received[0] != signal.SIGINT and s != signal.SIGINT
             signal.signal(s, signal.SIG_IGN if stopping else h)
+
+
+class Diverged(RuntimeError):
+    """Every run's Q function stopped being finite at ``step`` (``on_divergence=stop``); the
+    run's files are written. Exit status 3."""
+
+    exit_code = 3
+
+    def __init__(self, step: int):
+        super().__init__(f"the update diverged at step {step}")
+        self.step = step
+        self.run_dirs: list = []

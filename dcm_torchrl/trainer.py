@@ -47,7 +47,7 @@ from dcm_torchrl.rundir import (
     write_config,
     write_results,
 )
-from dcm_torchrl.signals import Interrupted, stop_on_signals
+from dcm_torchrl.signals import Diverged, Interrupted, stop_on_signals
 from dcm_torchrl.stats import mean_std_by_key
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
@@ -181,7 +181,9 @@ class Trainer:
             raise interrupted
         return self.summaries[0]
 
-    def _train(self, dirs: list[Path], separate: bool, variant: str) -> Interrupted | None:
+    def _train(
+        self, dirs: list[Path], separate: bool, variant: str
+    ) -> Interrupted | Diverged | None:
         """The loop and the final writes; returns how it was stopped early, if it was."""
         cfg = self.cfg
         writers = []
@@ -211,11 +213,13 @@ class Trainer:
                     progress.update(100)
         except KeyboardInterrupt as stop:  # Ctrl-C, SIGTERM, SIGHUP: write what there is
             interrupted = stop if isinstance(stop, Interrupted) else Interrupted(signal.SIGINT)
+        except Diverged as stop:  # on_divergence=stop: every run's Q is NaN or inf
+            interrupted = stop
         finally:
             if progress is not None:
                 progress.close()
             wall = time.perf_counter() - start
-            stopped = interrupted is not None
+            stopped = isinstance(interrupted, Interrupted)
             per_run = [self._summary(wall, stopped, variant, r) for r in range(self.n_runs)]
             if separate:
                 self.summaries = per_run
@@ -287,8 +291,10 @@ class Trainer:
     def _check_finite(self) -> None:
         """Records the first window at which a run's table holds inf or NaN (a divergence).
 
-        One reduction per logging window, off the hot path. Training goes on, so that the
-        curves show what a diverged learner does, and the summary says when it happened.
+        One reduction per logging window, off the hot path. With ``on_divergence=continue``
+        training goes on, so that the curves show what a diverged learner does; with ``stop``
+        (the default) it ends once every run has diverged (:class:`Diverged`, raised after the
+        window is logged). Either way the summary says when it happened.
         """
         for run, ok in enumerate(self.learner.finite_runs().tolist()):
             if not ok and self.diverged_at[run] is None:
@@ -301,6 +307,11 @@ class Trainer:
 
     def _log(self, writers, steps_per_second: float, progress) -> None:
         self._check_finite()
+        self._log_window(writers, steps_per_second, progress)
+        if self.cfg.on_divergence == "stop" and all(d is not None for d in self.diverged_at):
+            raise Diverged(self.step_count)
+
+    def _log_window(self, writers, steps_per_second: float, progress) -> None:
         windows = self.metrics.pop_window(self._window_steps)
         self._window_steps = 0
         step = self.step_count

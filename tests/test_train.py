@@ -241,6 +241,7 @@ def test_a_diverging_update_is_reported(recwarn):
         "total_steps=500",
         "log_interval=250",
         "eval_interval=0",
+        "on_divergence=continue",
     )
     summary = Trainer(cfg).train()
     assert summary["diverged_at"] == 250  # not finite at the first check already
@@ -275,3 +276,19 @@ def test_summary_final_is_the_mean_of_the_curves_last_tenth():
         evals["step"] == [2000]
         and final["eval/captures_per_1000_steps"] == (evals["captures_per_1000_steps"][-1])
     )
+
+
+def test_a_diverged_run_stops_with_its_files_and_exit_status_3(tmp_path, train_py, capsys):
+    """Issue 12, item 9: by default (on_divergence=stop) a run whose Q is no longer finite ends
+    at that logging window: summary written (diverged_at, not completed), one line, status 3."""
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        train_py(
+            "algo=vdn", "algo.step=per_robot", "robots=8", "num_envs=8", "total_steps=5000",
+            "log_interval=250", "eval_interval=0", "progress=false", f"hydra.run.dir={run_dir}",
+        )  # fmt: skip
+    assert stop.value.code == 3
+    assert "diverged at step 250 of 5000" in capsys.readouterr().err
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["diverged_at"] == 250 and summary["steps"] == 250
+    assert not summary["completed"] and not summary["interrupted"]
