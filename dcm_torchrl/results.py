@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from dcm_torchrl.figures import colormap, new_figure, save_figure
+from dcm_torchrl.rundir import MOVING_ASIDE, PREVIOUS
 from dcm_torchrl.stats import (
     FINAL_FRACTION,
     bootstrap_mean_band,
@@ -58,6 +59,8 @@ def find_summaries(paths, warn: Callable[[str], None] = _warn) -> list[dict]:
     found, seen = [], set()
     for path in map(Path, paths):
         files = [path] if path.is_file() else sorted(path.rglob("summary.json"))
+        # a run kept aside by a rerun (rundir.PREVIOUS) has been replaced, or is being
+        files = [f for f in files if f == path or f.parent.name not in (PREVIOUS, MOVING_ASIDE)]
         for f in files:
             real = f.resolve()
             if real in seen:

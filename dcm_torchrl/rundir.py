@@ -12,7 +12,9 @@ one format.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
+import shutil
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -22,23 +24,55 @@ from dcm_torchrl.io import save_torch, write_json, write_text
 from dcm_torchrl.metrics import success_metric
 from dcm_torchrl.stats import final_value, mean_std
 
-#: Files a run writes; :func:`prepare_run_dir` removes them before a run with ``exists=overwrite``.
+#: Files a run writes; :func:`prepare_run_dir` moves them aside before a rerun.
 RUN_FILES = ("summary.json", "qtable.pt", "config.yaml")
+#: Where a rerun keeps the last complete run of its directory until it completes itself.
+PREVIOUS = "previous"
+MOVING_ASIDE = ".previous.partial"  # the move into PREVIOUS, until it is whole
+
+
+def _artefacts(run_dir: Path) -> list[Path]:
+    old = [run_dir / f for f in RUN_FILES if (run_dir / f).exists()]
+    return old + sorted(run_dir.glob("events.out.tfevents.*"))
+
+
+def _complete(run_dir: Path) -> bool:
+    try:
+        return bool(json.loads((run_dir / "summary.json").read_text()).get("completed"))
+    except (OSError, ValueError):
+        return False
 
 
 def prepare_run_dir(run_dir: Path, exists: str) -> None:
-    """Refuses (``exists=error``) or clears (``overwrite``) the artefacts of an earlier run."""
-    old = [run_dir / f for f in RUN_FILES if (run_dir / f).exists()]
-    old += sorted(run_dir.glob("events.out.tfevents.*"))
-    if not old:
-        return
-    if exists == "error":
+    """Refuses (``exists=error``) a directory that holds a run, or (``overwrite``) keeps its last
+    complete run in ``previous/`` until the new run completes (:func:`finish_run_dir`).
+
+    So a kill at any moment leaves a complete run: the old one (in ``previous/``, or still in
+    place) or the new one. Which run ``previous/`` keeps: the files in place if they are a
+    complete run or ``previous/`` is not one; otherwise (an interrupted rerun, with the
+    complete run already in ``previous/``) the interrupted files go. Each move is an atomic
+    rename; a move cut short by a kill (``.previous.partial/``) is finished by the next start.
+    """
+    old, moving, previous = _artefacts(run_dir), run_dir / MOVING_ASIDE, run_dir / PREVIOUS
+    if old and exists == "error":
         raise FileExistsError(
             f"run directory {run_dir} already holds a run ({old[0].name}); "
             "pass exists=overwrite or choose another seed/config"
         )
-    for f in old:
-        f.unlink()
+    if moving.exists() or (old and (_complete(run_dir) or not _complete(previous))):
+        moving.mkdir(exist_ok=True)
+        for f in old:
+            os.replace(f, moving / f.name)
+        shutil.rmtree(previous, ignore_errors=True)
+        os.replace(moving, previous)
+    else:
+        for f in old:
+            f.unlink()
+
+
+def finish_run_dir(run_dir: Path) -> None:
+    """The new run is complete: the previous one it replaces goes."""
+    shutil.rmtree(run_dir / PREVIOUS, ignore_errors=True)
 
 
 #: The lock file a training holds in each run directory it writes.

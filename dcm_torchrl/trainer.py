@@ -40,6 +40,7 @@ from dcm_torchrl.logging import ScalarWriter
 from dcm_torchrl.metrics import TrainingMetrics, success_metric
 from dcm_torchrl.rundir import (
     aggregate_summary,
+    finish_run_dir,
     locked_run_dir,
     prepare_run_dir,
     run_dirs,
@@ -230,6 +231,8 @@ class Trainer:
                 writers[r].close()
                 state = self.learner.run_state(r if separate else None)
                 write_results(d, state, self.summaries[r])
+                if self.summaries[r]["completed"]:
+                    finish_run_dir(d)  # the run it replaces (previous/) goes only now
         return interrupted
 
     # ------------------------------------------------------------------ evaluation

@@ -171,3 +171,60 @@ def test_runs_log_as_one_aggregate(tmp_path):
 
 def _nan_as_none(history: dict) -> dict:
     return {k: [None if v != v else v for v in values] for k, values in history.items()}
+
+
+def _train(run_dir, steps=40, stop_at=None, monkeypatch=None):
+    trainer = Trainer(
+        config("robots=2", f"total_steps={steps}", "log_interval=10", "eval_interval=0")
+    )
+    if stop_at is not None:  # a Ctrl-C at step stop_at
+        step = trainer.train_step
+
+        def train_step():
+            if trainer.step_count == stop_at:
+                raise KeyboardInterrupt
+            return step()
+
+        monkeypatch.setattr(trainer, "train_step", train_step)
+        with pytest.raises(KeyboardInterrupt):
+            trainer.train(run_dir)
+        return trainer
+    trainer.train(run_dir)
+    return trainer
+
+
+def test_a_rerun_replaces_the_old_run_only_when_it_completes(tmp_path, monkeypatch):
+    """Issue 12, item 2: while a rerun trains (and if it is stopped) the last complete run is in
+    previous/; once the rerun completes, it is the run and previous/ is gone."""
+    from dcm_torchrl.results import find_summaries
+
+    run_dir = tmp_path / "run"
+    _train(run_dir, steps=40)
+    first = json.loads((run_dir / "summary.json").read_text())
+    _train(run_dir, steps=80, stop_at=30, monkeypatch=monkeypatch)  # stopped rerun
+    kept = json.loads((run_dir / "previous" / "summary.json").read_text())
+    assert kept == first and (run_dir / "previous" / "qtable.pt").exists()
+    assert json.loads((run_dir / "summary.json").read_text())["interrupted"]
+    assert [s["steps"] for s in find_summaries([tmp_path])] == [30]  # previous/ is not a seed
+    _train(run_dir, steps=80, stop_at=20, monkeypatch=monkeypatch)  # stopped again
+    assert json.loads((run_dir / "previous" / "summary.json").read_text()) == first
+    _train(run_dir, steps=80)  # completes
+    assert not (run_dir / "previous").exists()
+    assert json.loads((run_dir / "summary.json").read_text())["steps"] == 80
+
+
+def test_a_move_aside_cut_short_is_finished_at_the_next_start(tmp_path):
+    """A kill in the middle of moving the old run aside leaves it split between the directory
+    and .previous.partial/; the next start puts it back together in previous/."""
+    from dcm_torchrl.rundir import MOVING_ASIDE, prepare_run_dir
+
+    run_dir = tmp_path / "run"
+    _train(run_dir, steps=40)
+    moving = run_dir / MOVING_ASIDE
+    moving.mkdir()
+    (run_dir / "summary.json").rename(moving / "summary.json")  # the kill: one file moved
+    prepare_run_dir(run_dir, "overwrite")
+    previous = run_dir / "previous"
+    assert not moving.exists() and (previous / "summary.json").exists()
+    assert (previous / "qtable.pt").exists() and (previous / "config.yaml").exists()
+    assert not (run_dir / "qtable.pt").exists()
