@@ -40,4 +40,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, log_interval, exists, device, compile, eval_interval, eval_steps, eval_envs]
+        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, exists, compile]

@@ -30,12 +30,16 @@ def test_multirun_then_compare(tmp_path, train_py, capsys):
     summaries = sorted(sweep.rglob("summary.json"))
     assert len(summaries) == 8
     assert (
-        sweep / "moving_target/robots_2/iql/num_envs=2,total_steps=100/seed_1/summary.json"
+        sweep
+        / "moving_target/robots_2/iql/eval_interval=0,log_interval=50,num_envs=2,total_steps=100/seed_1/summary.json"
     ).exists()
     capsys.readouterr()
     assert load_script("compare").main([str(sweep), "--out", str(tmp_path / "cmp")]) == 0
     out = capsys.readouterr().out
-    assert "| moving_target | 2 | iql[num_envs=2,total_steps=100] | 2 |" in out
+    assert (
+        "| moving_target | 2 | iql[eval_interval=0,log_interval=50,num_envs=2,total_steps=100] | 2 |"
+        in out
+    )
     rows = json.loads((tmp_path / "cmp" / "table.json").read_text())
     assert len(rows) == 4 and all(r["seeds"] == 2 for r in rows)
     # Each row's mean is the mean over its seeds of each run's final value.
@@ -115,7 +119,14 @@ def test_an_aggregate_has_its_own_directory_and_is_not_counted_as_a_seed(
     common = ["robots=2", "num_envs=2", "total_steps=40", "log_interval=20", "eval_interval=0"]
     train_py(*common, "progress=false", cwd=tmp_path)
     train_py(*common, "runs=2", "log_runs=aggregate", "progress=false", cwd=tmp_path)
-    base = tmp_path / "runs" / "moving_target" / "robots_2" / "dcm" / "num_envs=2,total_steps=40"
+    base = (
+        tmp_path
+        / "runs"
+        / "moving_target"
+        / "robots_2"
+        / "dcm"
+        / "eval_interval=0,log_interval=20,num_envs=2,total_steps=40"
+    )
     assert sorted(p.name for p in base.iterdir()) == ["aggregate_seeds_0-1", "seed_0"]
     assert "run_seeds" not in json.loads((base / "seed_0" / "summary.json").read_text())
     aggregate = json.loads((base / "aggregate_seeds_0-1" / "summary.json").read_text())
@@ -123,5 +134,8 @@ def test_an_aggregate_has_its_own_directory_and_is_not_counted_as_a_seed(
     capsys.readouterr()
     assert load_script("compare").main([str(tmp_path / "runs"), "--out", str(tmp_path / "c")]) == 0
     captured = capsys.readouterr()
-    assert "| moving_target | 2 | dcm[num_envs=2,total_steps=40] | 1 |" in captured.out
+    assert (
+        "| moving_target | 2 | dcm[eval_interval=0,log_interval=20,num_envs=2,total_steps=40] | 1 |"
+        in captured.out
+    )
     assert "aggregate_seeds_0-1: an aggregate of 2 runs, not one seed" in captured.err

@@ -133,11 +133,14 @@ def test_runs_log_separately_in_the_standard_layout(tmp_path, train_py):
         "runs=3",
         cwd=tmp_path,
     )
-    base = tmp_path / "runs/moving_target/robots_2/dcm/num_envs=2,total_steps=60"
+    base = (
+        tmp_path
+        / "runs/moving_target/robots_2/dcm/eval_interval=0,log_interval=30,num_envs=2,total_steps=60"
+    )
     for seed in (5, 6, 7):
         summary = json.loads((base / f"seed_{seed}/summary.json").read_text())
         assert summary["seed"] == seed and summary["completed"]
-        assert summary["label"] == "dcm[num_envs=2,total_steps=60]"
+        assert summary["label"] == "dcm[eval_interval=0,log_interval=30,num_envs=2,total_steps=60]"
         assert summary["config"]["runs"] == 1 and summary["config"]["seed"] == seed
         assert torch.load(base / f"seed_{seed}/qtable.pt")["table"].shape == (2, 362, 4)
         assert len(list((base / f"seed_{seed}").glob("events.out.tfevents.*"))) == 1
@@ -228,3 +231,22 @@ def test_a_move_aside_cut_short_is_finished_at_the_next_start(tmp_path):
     assert not moving.exists() and (previous / "summary.json").exists()
     assert (previous / "qtable.pt").exists() and (previous / "config.yaml").exists()
     assert not (run_dir / "qtable.pt").exists()
+
+
+def test_sweep_jobs_that_differ_in_logging_keys_get_directories_of_their_own(tmp_path, train_py):
+    """Issue 12, item 1: eval_steps and log_interval change what a run writes, so a sweep over
+    them keeps four runs (it used to keep one summary.json of four)."""
+    sweep = tmp_path / "sweep"
+    train_py(
+        "-m", "robots=2", "num_envs=2", "total_steps=100", "eval_interval=50",
+        "eval_steps=10,20", "log_interval=25,50", "progress=false", f"hydra.sweep.dir={sweep}",
+    )  # fmt: skip
+    summaries = sorted(sweep.rglob("summary.json"))
+    assert len(summaries) == 4
+    settings = set()
+    for path in summaries:
+        config = json.loads(path.read_text())["config"]
+        settings.add((config["eval_steps"], config["log_interval"]))
+        written = (path.parent / "config.yaml").read_text()
+        assert f"eval_steps: {config['eval_steps']}" in written  # one job's files per directory
+    assert settings == {(10, 25), (10, 50), (20, 25), (20, 50)}

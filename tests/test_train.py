@@ -74,9 +74,12 @@ def test_default_layout_and_overwrite(tmp_path, train_py):
     ]
     for _ in range(2):
         train_py(*args, cwd=tmp_path)
-    run_dir = tmp_path / "runs/moving_target/robots_1/dcm/num_envs=2,total_steps=50/seed_3"
+    run_dir = (
+        tmp_path
+        / "runs/moving_target/robots_1/dcm/eval_interval=0,log_interval=25,num_envs=2,total_steps=50/seed_3"
+    )
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["label"] == "dcm[num_envs=2,total_steps=50]"
+    assert summary["label"] == "dcm[eval_interval=0,log_interval=25,num_envs=2,total_steps=50]"
     assert (
         len(list(run_dir.glob("events.out.tfevents.*"))) == 1
     )  # the first run's events were replaced
