@@ -32,6 +32,7 @@ from dcm_torchrl.config import (
     TableQConfig,
     TabularQConfig,
     VDNConfig,
+    check_encoding,
 )
 from dcm_torchrl.envs import MultiRobotGridEnv
 from dcm_torchrl.learners import Learner, NeuralLearner, NoUpdate, TabularLearner
@@ -94,7 +95,9 @@ def _learner(
     (``loss_class``), how it learns (the exact step, or Adam on the loss), a policy."""
     policy = make_policy(cfg, seed, env.device)
     options = {"gamma": cfg.gamma, "waiting": cfg.waiting, "waiting_reward": cfg.waiting_reward}
-    build_network = None if q is None else q_function(q.name).build  # None: the tables
+    q = TableQConfig() if q is None else q
+    check_encoding(env.encoding, q)  # a table reads the index; networks say what they read
+    build_network = q_function(q.name).build  # None: the tables
     if build_network is not None:
         seeds = _seeds(seed)
         # Each run's network is initialised from its own seed: the same weights alone or in a
@@ -117,11 +120,6 @@ def _learner(
             hard_update_interval=q.hard_update_interval,
             device=env.device,
         )
-    check(
-        env.encoding == "index",
-        f"env.encoding={env.encoding} is not allowed with q=table: a table looks up the state "
-        "index (env.encoding=index); features need a network (q=mlp)",
-    )
     q_table = _table(env, init=cfg.init_q, dtype=dtype)
     loss = loss_class(q_table, *loss_args, **options)
     update = TabularQUpdate(

@@ -271,15 +271,10 @@ class TrainConfig:
             _check_at_least(key, value, minimum)
         if self.q == MISSING:  # built in Python rather than composed: the tables
             self.q = TableQConfig()
-        encodings = type(self.q).ENCODINGS
-        if self.env is not MISSING and self.env.encoding is None:  # what the Q function takes
-            self.env = dataclasses.replace(self.env, encoding=encodings[0])
         if self.env is not MISSING:
-            _check(
-                self.env.encoding in encodings,
-                f"env.encoding={self.env.encoding} is not allowed with q={self.q.name}: it "
-                f"takes {' or '.join(encodings)}",
-            )
+            if self.env.encoding is None:  # what the Q function takes
+                self.env = dataclasses.replace(self.env, encoding=type(self.q).ENCODINGS[0])
+            check_encoding(self.env.encoding, self.q)
         if isinstance(self.q, NeuralQConfig):  # what a network learner does not do (yet)
             _check(
                 not self.compile,
@@ -315,6 +310,16 @@ class AnalyzeConfig:
         for key, low in (("robots", 1), ("samples", 1), ("grid_size", 1), ("empirical_steps", 0)):
             value = getattr(self, key)
             _check_at_least(key, value, low)
+
+
+def check_encoding(encoding: str, q) -> None:
+    """``q`` (a Q-function config) takes observations written as ``encoding``."""
+    encodings = type(q).ENCODINGS
+    _check(
+        encoding in encodings,
+        f"env.encoding={encoding} is not allowed with q={q.name}: it takes "
+        f"{' or '.join(encodings)}",
+    )
 
 
 def _check_device(device: str) -> None:

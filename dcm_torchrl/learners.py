@@ -191,14 +191,14 @@ class RunSampler(Sampler):
         super().__init__()
         self.n_runs = len(seeds)
         self.rng = CounterRNG(env_keys(seeds, 1, device=device))  # one stream per run
+        self._run_column = torch.arange(self.n_runs, device=device).unsqueeze(-1)  # [R, 1]
 
     def sample(self, storage, batch_size: int):
         rows = self.rng.randint(len(storage), (batch_size,), self.STREAM)  # [R, batch]
         self.rng.advance()
         if self.n_runs == 1:
             return rows[0], {}
-        runs = torch.arange(self.n_runs, device=rows.device).unsqueeze(-1).expand_as(rows)
-        return (rows, runs), {}
+        return (rows, self._run_column.expand_as(rows)), {}
 
     def state_dict(self) -> dict:
         return {"rng": self.rng.get_state()}

@@ -132,21 +132,13 @@ def group_runs(
 
 def table_rows(groups: list[RunGroup]) -> list[dict]:
     rows = []
+    nan = (float("nan"),) * 3
     for g in groups:
-        if not g.finals:  # every run of the group diverged: a row that says so, no statistics
-            nan = float("nan")
-            rows.append(
-                {"env": g.env, "robots": g.robots, "label": g.label, "seeds": 0,
-                 "diverged": len(g.diverged), "metric": g.metric, "iqm": nan, "ci_low": nan,
-                 "ci_high": nan, "mean": nan, "std": nan, "run_iqm": nan, "run_ci_low": nan,
-                 "run_ci_high": nan}
-            )  # fmt: skip
-            continue
         finals = torch.tensor(g.finals, dtype=torch.float64)
-        point, low, high = stratified_bootstrap_ci(finals)
-        run_point, run_low, run_high = stratified_bootstrap_ci(
-            torch.tensor(g.means, dtype=torch.float64)
-        )
+        means = torch.tensor(g.means, dtype=torch.float64)
+        # A group whose runs all diverged has a row that says so, and no statistics.
+        point, low, high = stratified_bootstrap_ci(finals) if g.finals else nan
+        run_point, run_low, run_high = stratified_bootstrap_ci(means) if g.means else nan
         rows.append(
             {
                 "env": g.env,
@@ -158,8 +150,8 @@ def table_rows(groups: list[RunGroup]) -> list[dict]:
                 "iqm": point,
                 "ci_low": low,
                 "ci_high": high,
-                "mean": finals.mean().item(),
-                "std": finals.std().item() if len(finals) > 1 else 0.0,
+                "mean": finals.mean().item(),  # NaN for no runs
+                "std": 0.0 if len(finals) == 1 else finals.std().item(),
                 "run_iqm": run_point,
                 "run_ci_low": run_low,
                 "run_ci_high": run_high,

@@ -24,14 +24,35 @@ STOP_SIGNALS = tuple(
 )
 
 
-class Interrupted(KeyboardInterrupt):
+class RunStopped(BaseException):
+    """What a run that ended early says: where it stopped, where its files are, the exit status.
+
+    The trainer sets :attr:`step` and :attr:`run_dirs` once the files are written.
+    """
+
+    exit_code: int
+    step: int | None = None
+    run_dirs: tuple = ()
+    hint: str = ""  # said after the step
+
+    def cause(self) -> str:
+        raise NotImplementedError
+
+    def report(self, total_steps: int) -> str:
+        """The one line ``train.py`` prints."""
+        where = ", ".join(map(str, self.run_dirs[:2])) + (" ..." * (len(self.run_dirs) > 2))
+        return (
+            f"{self.cause()} at step {self.step} of {total_steps}{self.hint}; the run so far "
+            f"(summary.json, tables, TensorBoard events) is in {where or '-'}"
+        )
+
+
+class Interrupted(RunStopped, KeyboardInterrupt):
     """A run stopped by ``signum``; the exit status a shell expects is ``128 + signum``."""
 
     def __init__(self, signum: int):
         super().__init__(signum)
         self.signum = signum
-        self.step: int | None = None  # the training step it stopped at (set by the trainer)
-        self.run_dirs: list = []  # where the run's files were written
 
     @property
     def name(self) -> str:
@@ -40,6 +61,9 @@ class Interrupted(KeyboardInterrupt):
     @property
     def exit_code(self) -> int:
         return 128 + self.signum
+
+    def cause(self) -> str:
+        return f"interrupted by {self.name}"
 
 
 @contextlib.contextmanager
@@ -68,13 +92,16 @@ def stop_on_signals():
             signal.signal(s, signal.SIG_IGN if stopping else h)
 
 
-class Diverged(RuntimeError):
+class Diverged(RunStopped, RuntimeError):
     """Every run's Q function stopped being finite at ``step`` (``on_divergence=stop``); the
     run's files are written. Exit status 3."""
 
     exit_code = 3
+    hint = ": the Q function is not finite (docs/theory.md; on_divergence=continue trains on)"
 
     def __init__(self, step: int):
         super().__init__(f"the update diverged at step {step}")
         self.step = step
-        self.run_dirs: list = []
+
+    def cause(self) -> str:
+        return "diverged"

@@ -38,25 +38,12 @@ def run(cfg: DictConfig) -> dict:
 
 @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> float:
-    from dcm_torchrl.signals import Diverged, Interrupted
+    from dcm_torchrl.signals import RunStopped
 
     try:
         summary = run(cfg)
-    except Diverged as stop:  # on_divergence=stop
-        print(
-            f"diverged at step {stop.step} of {cfg.total_steps}: the Q function is not finite "
-            f"(docs/theory.md); the run so far is in {stop.run_dirs[0] if stop.run_dirs else '-'}"
-            "; on_divergence=continue trains on",
-            file=sys.stderr,
-        )
-        sys.exit(stop.exit_code)
-    except Interrupted as stop:  # SIGINT, SIGTERM, SIGHUP: the run's files are written
-        where = ", ".join(str(d) for d in stop.run_dirs[:2]) + (" ..." * (len(stop.run_dirs) > 2))
-        print(
-            f"interrupted by {stop.name} at step {stop.step} of {cfg.total_steps}; the run so far "
-            f"(summary.json with interrupted=true, tables, TensorBoard events) is in {where}",
-            file=sys.stderr,
-        )
+    except RunStopped as stop:  # a signal, or on_divergence=stop: the run's files are written
+        print(stop.report(cfg.total_steps), file=sys.stderr)
         sys.exit(stop.exit_code)
     # Returned so that Hydra sweepers (e.g. Optuna) can optimise the final success rate.
     return summary["final"][summary["success_metric"]]

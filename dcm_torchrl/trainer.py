@@ -48,7 +48,7 @@ from dcm_torchrl.rundir import (
     write_config,
     write_results,
 )
-from dcm_torchrl.signals import Diverged, Interrupted, stop_on_signals
+from dcm_torchrl.signals import Diverged, Interrupted, RunStopped, stop_on_signals
 from dcm_torchrl.stats import mean_std_by_key
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
@@ -176,15 +176,13 @@ class Trainer:
         with contextlib.ExitStack() as held, stop_on_signals():
             for d in dirs:  # a second training into the same directory is refused
                 held.enter_context(locked_run_dir(d))
-            interrupted = self._train(dirs, separate, variant)
-        if interrupted is not None:
-            interrupted.step, interrupted.run_dirs = self.step_count, dirs
-            raise interrupted
+            stopped_by = self._train(dirs, separate, variant)
+        if stopped_by is not None:
+            stopped_by.step, stopped_by.run_dirs = self.step_count, tuple(dirs)
+            raise stopped_by
         return self.summaries[0]
 
-    def _train(
-        self, dirs: list[Path], separate: bool, variant: str
-    ) -> Interrupted | Diverged | None:
+    def _train(self, dirs: list[Path], separate: bool, variant: str) -> RunStopped | None:
         """The loop and the final writes; returns how it was stopped early, if it was."""
         cfg = self.cfg
         writers = []
@@ -193,7 +191,7 @@ class Trainer:
             write_config(d, self._config_dict(r if separate else None))
             writers.append(ScalarWriter(d))
         progress = _progress_bar(cfg.total_steps, cfg.progress)
-        interrupted = None
+        stopped_by = None
         start = window_start = time.perf_counter()
         window_start_steps = self._window_steps
         try:
@@ -213,15 +211,15 @@ class Trainer:
                 elif progress is not None and self.step_count % 100 == 0:
                     progress.update(100)
         except KeyboardInterrupt as stop:  # Ctrl-C, SIGTERM, SIGHUP: write what there is
-            interrupted = stop if isinstance(stop, Interrupted) else Interrupted(signal.SIGINT)
+            stopped_by = stop if isinstance(stop, Interrupted) else Interrupted(signal.SIGINT)
         except Diverged as stop:  # on_divergence=stop: every run's Q is NaN or inf
-            interrupted = stop
+            stopped_by = stop
         finally:
             if progress is not None:
                 progress.close()
             wall = time.perf_counter() - start
-            stopped = isinstance(interrupted, Interrupted)
-            per_run = [self._summary(wall, stopped, variant, r) for r in range(self.n_runs)]
+            interrupted = isinstance(stopped_by, Interrupted)
+            per_run = [self._summary(wall, interrupted, variant, r) for r in range(self.n_runs)]
             if separate:
                 self.summaries = per_run
             else:
@@ -233,7 +231,7 @@ class Trainer:
                 write_results(d, state, self.summaries[r])
                 if self.summaries[r]["completed"]:
                     finish_run_dir(d)  # the run it replaces (previous/) goes only now
-        return interrupted
+        return stopped_by
 
     # ------------------------------------------------------------------ evaluation
     def reference_evaluation(self, run: int = 0) -> dict[str, float]:

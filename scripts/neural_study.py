@@ -61,75 +61,38 @@ def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: i
         "progress=false",
         f"log_interval={max(steps // 10, 1)}",
     )
-    evaluation = (f"eval_interval={max(steps // 5, 1)}", "eval_steps=1000")
-    jobs = []
-    for observation in ("relative", "absolute"):
-        for n in robots:
-            for algo in ALGOS:
-                for q in Q_FUNCTIONS:
-                    jobs.append(
-                        Job(
-                            "moving",
-                            (
-                                f"algo={algo}",
-                                f"q={q}",
-                                f"robots={n}",
-                                f"env.observation={observation}",
-                                f"total_steps={steps}",
-                                *common,
-                                *evaluation,
-                            ),
-                        )
-                    )
-    for n in robots:
-        for algo in ALGOS:
-            jobs.append(
-                Job(
-                    "table_long",
-                    (
-                        f"algo={algo}",
-                        f"robots={n}",
-                        f"total_steps={long_steps}",
-                        *common,
-                        f"eval_interval={max(long_steps // 5, 1)}",
-                        "eval_steps=1000",
-                    ),
-                )
-            )
-    for n in robots:
-        jobs.append(
-            Job(
-                "absolute_long",
-                (
-                    "algo=iql",
-                    "q=mlp",
-                    f"robots={n}",
-                    "env.observation=absolute",
-                    f"total_steps={long_steps}",
-                    *common,
-                    f"eval_interval={max(long_steps // 5, 1)}",
-                    "eval_steps=1000",
-                ),
-            )
+
+    def job(experiment: str, length: int, *overrides: str) -> Job:
+        """``length`` joint steps, evaluated greedily five times."""
+        evaluation = (f"eval_interval={max(length // 5, 1)}", "eval_steps=1000")
+        return Job(experiment, (*overrides, f"total_steps={length}", *common, *evaluation))
+
+    jobs = [
+        job("moving", steps, f"algo={a}", f"q={q}", f"robots={n}", f"env.observation={o}")
+        for o in ("relative", "absolute")
+        for n in robots
+        for a in ALGOS
+        for q in Q_FUNCTIONS
+    ]
+    jobs += [
+        job("table_long", long_steps, f"algo={a}", f"robots={n}") for n in robots for a in ALGOS
+    ]
+    jobs += [
+        job(
+            "absolute_long",
+            long_steps,
+            "algo=iql",
+            "q=mlp",
+            f"robots={n}",
+            "env.observation=absolute",
         )
-    for algo in ALGOS:
+        for n in robots
+    ]
+    for a in ALGOS:
         for q in Q_FUNCTIONS:
             beta = ("algo.beta=null",) if q == "mlp" else ()  # hysteresis is a tabular step size
             jobs.append(
-                Job(
-                    "box",
-                    (
-                        "env=box_pushing",
-                        f"algo={algo}",
-                        f"q={q}",
-                        "robots=2",
-                        *beta,
-                        f"total_steps={box_steps}",
-                        *common,
-                        f"eval_interval={max(box_steps // 5, 1)}",
-                        "eval_steps=1000",
-                    ),
-                )
+                job("box", box_steps, "env=box_pushing", f"algo={a}", f"q={q}", "robots=2", *beta)
             )
     return jobs
 

@@ -27,8 +27,14 @@ from collections.abc import Callable
 import torch
 
 from dcm_torchrl.benchmark import NEURAL
-from dcm_torchrl.benchmark.harness import measure, peak_memory_mb, record, reset_peak
-from dcm_torchrl.config import ENV_CONFIGS, DCMConfig, MLPQConfig, TrainConfig
+from dcm_torchrl.benchmark.harness import (
+    measure,
+    peak_memory_mb,
+    record,
+    reset_peak,
+    train_config,
+)
+from dcm_torchrl.config import ENV_CONFIGS, MLPQConfig, TrainConfig
 from dcm_torchrl.trainer import Trainer
 
 #: The env the neural step is timed on.
@@ -73,16 +79,10 @@ def neural_train_config(
 ) -> TrainConfig:
     """``python train.py q=mlp num_envs=B robots=n eval_interval=0`` (DCM, uniform ``f``,
     Boltzmann at T = 1, the default MLP), on :data:`NEURAL_ENV` with ``env_options``."""
-    return TrainConfig(
+    return dataclasses.replace(
+        train_config(NEURAL_ENV, B, n, device),
         env=ENV_CONFIGS[NEURAL_ENV](**(env_options or {})),
-        algo=DCMConfig(),
         q=MLPQConfig() if q is None else q,
-        robots=n,
-        num_envs=B,
-        seed=0,
-        device=str(device),
-        progress=False,
-        eval_interval=0,
     )
 
 

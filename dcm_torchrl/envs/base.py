@@ -145,11 +145,7 @@ class MultiRobotGridEnv(EnvBase):
         self.n_states = n_states
         self.max_steps = max_steps
         self.n_runs = n_runs
-        self.encoding = "index" if encoding is None else encoding
-        check(
-            self.encoding in ENCODINGS,
-            f"encoding={encoding!r} is not allowed; choose one of {list(ENCODINGS)}",
-        )
+        self.encoding = "index" if encoding is None else encoding  # validated by the Config
         self.envs_per_run = num_envs // n_runs
         self.run_seeds = list(range(n_runs))
         self.rng = CounterRNG(env_keys(self.run_seeds, self.envs_per_run, device=self.device))
@@ -263,11 +259,9 @@ class MultiRobotGridEnv(EnvBase):
     def _observation_spec(self):
         B, n, dev = self.batch_size, self.n_robots, self.device
         if self.encoding == "index":
-            self.n_features = None
             return Categorical(self.n_states, shape=(*B, n), dtype=torch.int64, device=dev)
         low, high = self._feature_bounds()  # [F]
-        self.n_features = F = low.numel()
-        shape = (*B, n, F)
+        shape = (*B, n, low.numel())
         return Bounded(
             low=low.to(dev).expand(shape),
             high=high.to(dev).expand(shape),
@@ -275,6 +269,13 @@ class MultiRobotGridEnv(EnvBase):
             dtype=torch.float32,
             device=dev,
         )
+
+    @property
+    def n_features(self) -> int | None:
+        """``F``, the features per robot (None under ``encoding="index"``)."""
+        if self.encoding == "index":
+            return None
+        return self.full_observation_spec["agents", "observation"].shape[-1]
 
     def _encode(self, state: State) -> torch.Tensor:
         """The observation under :attr:`encoding`: ``[B, n]`` indices or ``[B, n, F]`` features."""

@@ -128,6 +128,14 @@ class BoxPushingEnv(MultiRobotGridEnv):
         )
         self.walls = self.map.walls.to(self.device)  # [H * W]
         self.wall_view = self._local_wall_view()  # [H * W, 8]
+        # Constants of the features, made once rather than every step.
+        self._coordinate_scale = torch.tensor(
+            [1.0 / max(H - 1, 1), 1.0 / max(W - 1, 1)], device=self.device
+        )  # [2]
+        self._kept_while_waiting = torch.zeros(
+            self.N_FEATURES, dtype=torch.bool, device=self.device
+        )
+        self._kept_while_waiting[8] = True  # the "waiting" phase flag
         self.candidates = box_candidates(self.map).to(self.device)  # [K] cells the box may use
         self.exit_position = grid.cell_position(
             torch.tensor(self.map.exit, device=self.device), W
@@ -246,9 +254,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
     def _features(self, state: State) -> torch.Tensor:
         position, box, waiting = state["position"], state["box"], state["waiting"]
         B, n = waiting.shape
-        scale = torch.tensor(
-            [1.0 / max(self.height - 1, 1), 1.0 / max(self.width - 1, 1)], device=self.device
-        )
+        scale = self._coordinate_scale  # [2]
         pushing = state["found"].all(-1, keepdim=True).expand(B, n)  # [B, n]
         searching = ~pushing & ~waiting
         phase = torch.stack((searching, pushing, waiting), -1).float()  # [B, n, 3]
@@ -263,9 +269,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         view = self.wall_view[grid.cell_index(position, self.width)]  # [B, n, 8]
         features = torch.cat((coords, phase, view), -1)  # [B, n, 17]
         # A waiting robot keeps only its phase flag.
-        keep = torch.zeros(self.N_FEATURES, dtype=torch.bool, device=self.device)
-        keep[8] = True
-        return features.masked_fill(waiting.unsqueeze(-1) & ~keep, 0.0)
+        return features.masked_fill(waiting.unsqueeze(-1) & ~self._kept_while_waiting, 0.0)
 
     def _observe(self, state: State) -> torch.Tensor:
         own = grid.cell_index(state["position"], self.width)  # [B, n] search states
