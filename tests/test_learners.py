@@ -407,3 +407,51 @@ def test_a_network_run_inside_a_batch_of_runs_is_the_run_alone(extra):
                 for s in (summary, batched.summaries[r])
             )
             assert mine == theirs, (r, key)
+
+
+def test_replay_samples_have_the_loss_keys_and_one_row_per_run():
+    """The learner's replay buffer: a sample is ``[batch]`` for one run and ``[R, batch]`` for
+    R runs, with the loss module's keys; row r holds only run r's transitions and is what run
+    r's seed samples alone."""
+    from dcm_torchrl.config import DCMConfig, MLPQConfig
+
+    q = MLPQConfig(batch_size=8, learning_starts=10_000)  # store only: no gradient step
+    cfg = config("q=mlp", "robots=2")
+    batched_env = make_env(cfg.env, n_robots=2, num_envs=3 * 4, seed=5, n_runs=3)
+    batched = build_learner(DCMConfig(), batched_env, seed=[5, 6, 7], q=q)
+    alone_env = make_env(cfg.env, n_robots=2, num_envs=4, seed=6)
+    alone = build_learner(DCMConfig(), alone_env, seed=6, q=q)
+    for env, learner in ((batched_env, batched), (alone_env, alone)):
+        env.reset()
+        for _ in range(5):
+            obs, _ = env.observation()
+            learner.update(env.step_tensors(torch.zeros(obs.shape[:2], dtype=torch.long)))
+    sample, single = batched.buffer.sample(), alone.buffer.sample()
+    assert sample.batch_size == (3, 8) and single.batch_size == (8,)
+    keys = batched.loss_keys()
+    for key in (keys.observation, keys.action, keys.waiting, ("next", keys.observation),
+                ("next", keys.reward), ("next", keys.terminated)):  # fmt: skip
+        assert key in sample.keys(True) and key in single.keys(True), key
+    assert sample[keys.observation].shape == (3, 8, 2, 3)  # [R, batch, n, F]
+    # run 1 of the batch (seed 6) samples exactly what seed 6 samples alone
+    assert torch.equal(sample[1][keys.observation], single[keys.observation])
+    assert torch.equal(sample[1]["next", keys.reward], single["next", keys.reward])
+
+
+def test_double_q_bootstraps_on_the_target_value_of_the_online_greedy_action():
+    """``q.double_q``: ``max_a`` of the next values is ``Q'(s', argmax_a Q(s', a))``."""
+    env = MovingTargetEnv(n_robots=2, num_envs=8, grid_size=4, seed=0)
+    net = OneHotMLP(2, env.n_states, 4, depth=1, num_cells=16)
+    correlation = make_correlation("uniform", 2)
+    loss = DCMLoss(net, correlation, gamma=0.9, delay_value=True, double_q=True)
+    with torch.no_grad():  # make the target differ from the online network
+        for p in loss.target_q_network_params.values(True, True):
+            p.add_(torch.randn_like(p))
+    obs = env.reset()["agents", "observation"]
+    online = net(obs)  # [B, n, A]
+    with loss.target_q_network_params.to_module(net):
+        target = net(obs)
+    greedy = online.argmax(-1, keepdim=True)
+    expected = target.gather(-1, greedy).squeeze(-1)  # [B, n]
+    assert torch.equal(loss.next_action_values(obs).amax(-1), expected)
+    assert not torch.equal(expected, target.amax(-1))  # it is not the plain target max
