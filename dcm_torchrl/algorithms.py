@@ -156,10 +156,10 @@ def _seeded(build: Callable[[], nn.Module], seed: int, device) -> nn.Module:
 
 def _checked_network(network: nn.Module, q, env: MultiRobotGridEnv) -> nn.Module:
     """``network``, once a probe observation shows it maps ``[*B, n, ...]`` to ``[*B, n, A]``."""
-    probe = env.full_observation_spec["agents", "observation"].zero()[:2]  # [2, n, ...]
+    probe = env.full_observation_spec["agents", "observation"].zero()[:2]  # [<=2, n, ...]
     with torch.no_grad():
         out = network(probe)
-    expected = (2, env.n_robots, env.n_actions)
+    expected = (probe.shape[0], env.n_robots, env.n_actions)  # one row for num_envs=1
     check(
         isinstance(out, torch.Tensor) and tuple(out.shape) == expected,
         f"q={q.name}: the network maps observations {tuple(probe.shape)} "
