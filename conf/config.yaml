@@ -30,9 +30,14 @@ exists: overwrite
 # `tensorboard --logdir runs` overlays runs and variants (e.g. algo.waiting=learn) never collide.
 # The last level (dcm_run_leaf) is seed_<k>, or aggregate_seeds_<k>-<k+R-1> for
 # runs=R log_runs=aggregate: an aggregate never writes over a seed's own run.
+# `resume=<run dir>` runs in that directory (dcm_resume_or), with the config of its checkpoint.
+# Hydra's record of the composition (.hydra/) is written by train.py, not by Hydra, so that a
+# command refused before it trains (exists=error, a locked or resumed directory) leaves the
+# record of the run there untouched.
 hydra:
+  output_subdir: null
   run:
-    dir: runs/${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/${dcm_run_leaf:${seed},${runs},${log_runs}}
+    dir: ${dcm_resume_or:${resume},'runs/${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/${dcm_run_leaf:${seed},${runs},${log_runs}}'}
   sweep:
     dir: runs/sweeps/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra:runtime.choices.env}/robots_${robots}/${algo.name}/${hydra.job.override_dirname}/${dcm_run_leaf:${seed},${runs},${log_runs}}
@@ -40,4 +45,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, exists, compile]
+        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, exists, compile, resume, checkpoint_interval, checkpoint_keep]

@@ -46,15 +46,28 @@ def run_leaf(seed: int, runs: int, log_runs: str) -> str:
     return f"seed_{seed}"
 
 
+def resume_or(resume: str | None, run_dir: str) -> str:
+    """The run directory: the one being resumed (``resume=<dir>``, or the directory of the
+    checkpoint file given), else ``run_dir``."""
+    if resume is None:
+        return run_dir
+    path = Path(resume)
+    if path.is_file():
+        path = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    return str(path)
+
+
 def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
 
     ``conf/*.yaml`` start from them (``defaults: [<name>_schema, _self_]``): the run
     (``train_schema``), the theory tool (``analyze_schema``), each env's config, each entry
     of the algorithm registry and each Q function (``q=table|mlp``). It also registers the
-    ``dcm_run_leaf`` resolver that ``conf/config.yaml``'s run directories use.
+    ``dcm_run_leaf`` and ``dcm_resume_or`` resolvers that ``conf/config.yaml``'s run
+    directories use.
     """
     OmegaConf.register_new_resolver("dcm_run_leaf", run_leaf, replace=True)
+    OmegaConf.register_new_resolver("dcm_resume_or", resume_or, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="analyze_schema", node=AnalyzeConfig)

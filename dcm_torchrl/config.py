@@ -22,6 +22,7 @@ from dcm_torchrl.checks import check as _check
 from dcm_torchrl.checks import check_at_least as _check_at_least
 from dcm_torchrl.checks import check_choice as _check_choice
 from dcm_torchrl.envs import ENVS, BoxPushingConfig, MovingTargetConfig
+from dcm_torchrl.errors import ConfigError
 from dcm_torchrl.objectives.common import WAITING_MODES
 from dcm_torchrl.objectives.correlation import CORRELATIONS
 from dcm_torchrl.objectives.vdn import VDN_STEPS
@@ -251,6 +252,10 @@ class TrainConfig:
     exists: str = "overwrite"  # an existing run directory: overwrite | error
     # stop: end the run (files written, exit status 3) once every run's Q is not finite | continue
     on_divergence: str = "stop"
+    # steps between checkpoints (0: only at the end and on a signal); see docs/reliability.md
+    checkpoint_interval: int = 10_000
+    checkpoint_keep: int = 2  # how many of the latest checkpoints a run directory keeps
+    resume: str | None = None  # a run directory: continue its run from its latest checkpoint
 
     @property
     def run_seeds(self) -> list[int]:
@@ -261,6 +266,8 @@ class TrainConfig:
         for key in ("robots", "num_envs", "runs", "total_steps", "log_interval"):
             _check_at_least(key, getattr(self, key), 1)
         _check_at_least("seed", self.seed, 0)
+        _check_at_least("checkpoint_interval", self.checkpoint_interval, 0)
+        _check_at_least("checkpoint_keep", self.checkpoint_keep, 1)
         _check_device(self.device)
         _check_choice("log_runs", self.log_runs, ("separate", "aggregate"))
         _check_choice("exists", self.exists, ("overwrite", "error"))
@@ -363,10 +370,15 @@ def _config_problems(node: DictConfig, obj, prefix: str = "") -> list[str]:
 
 def validated(cfg: DictConfig):
     """The dataclasses of a composed config (their ``__post_init__`` checks every value), once
-    no key is unknown and no number is non-finite; ``ValueError`` naming each problem."""
-    config = OmegaConf.to_object(cfg)
+    no key is unknown and no number is non-finite; :class:`~dcm_torchrl.errors.ConfigError`
+    (a ``ValueError``) naming each problem."""
+    try:
+        config = OmegaConf.to_object(cfg)
+    except ValueError as error:  # a dataclass's __post_init__: the message names the value
+        raise ConfigError(str(error)) from None
     problems = _config_problems(cfg, config)
-    _check(not problems, "; ".join(problems))
+    if problems:
+        raise ConfigError("; ".join(problems))
     return config
 
 

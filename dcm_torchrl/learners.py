@@ -6,8 +6,10 @@ else: the exploration :attr:`~Learner.policy`, :meth:`~Learner.action_values` fo
 the env writes them and a TorchRL collector or replay buffer returns them) or
 :meth:`~Learner.step` on the env's lean :class:`~dcm_torchrl.transition.Transition` (what the
 trainer passes, every step, without building a TensorDict), :meth:`~Learner.finite_runs` for the
-divergence check and :meth:`~Learner.run_state` for what a run directory keeps. A learner is an
-``nn.Module``, so its ``state_dict`` holds everything it learnt.
+divergence check, :meth:`~Learner.run_state` for what a run directory keeps and
+:meth:`~Learner.training_state` for what a checkpoint keeps. A learner is an ``nn.Module``, so
+its ``state_dict`` holds everything it learnt; a training state adds what it needs to go on
+learning exactly as it would have (the exploration stream's clock; an optimiser, a replay buffer).
 
 :class:`TabularLearner` is the exact batched tabular step of the paper (eq. 2, see
 :mod:`dcm_torchrl.objectives.tabular`); a learner with a network and an optimiser fits the same
@@ -113,6 +115,17 @@ class Learner(nn.Module):
     def run_state(self, run: int | None = None) -> dict:
         """What a run directory keeps of run ``run`` (None: all runs together)."""
         raise NotImplementedError
+
+    def training_state(self) -> dict:
+        """Everything a checkpoint needs to continue bit for bit: the module's ``state_dict``
+        (tables, networks, target networks) and the exploration policy's random clock."""
+        return {"module": self.state_dict(), "policy": self.policy.clock_state()}
+
+    def load_training_state(self, state: dict) -> None:
+        """Restores :meth:`training_state` in place (tensors keep their identity, so a compiled
+        step that holds them stays valid)."""
+        self.load_state_dict(state["module"])
+        self.policy.load_clock_state(state["policy"])
 
 
 class NoUpdate:
@@ -328,6 +341,23 @@ class NeuralLearner(Learner):
         R = self.n_runs
         finite = [p.detach().reshape(R, -1).isfinite().all(-1) for p in self.loss.parameters()]
         return torch.stack(finite).all(0)  # [R]
+
+    def training_state(self) -> dict:
+        """Adds the optimiser (Adam's moments), the replay buffer (storage, write cursor,
+        sampler clock) and a hard target update's counter to the module's state."""
+        return {
+            **super().training_state(),
+            "optimizer": self.optimizer.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "target_updater": {"counter": getattr(self.target_updater, "counter", 0)},
+        }
+
+    def load_training_state(self, state: dict) -> None:
+        super().load_training_state(state)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.buffer.load_state_dict(state["buffer"])
+        if hasattr(self.target_updater, "counter"):
+            self.target_updater.counter = int(state["target_updater"]["counter"])
 
     def run_state(self, run: int | None = None) -> dict:
         """The network's ``state_dict`` (run ``run``'s, under the single network's names)."""

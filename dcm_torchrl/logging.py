@@ -20,13 +20,20 @@ from torch.utils.tensorboard.summary import scalar
 class ScalarWriter:
     """Writes scalars to ``<run_dir>/events.out.tfevents.<time>.<host>``; buffered until flush."""
 
-    def __init__(self, run_dir: str | Path):
+    def __init__(self, run_dir: str | Path, purge_step: int | None = None):
+        """``purge_step``: a run resumed from a checkpoint continues in a new file of the same
+        directory; TensorBoard then drops the older files' points at steps ``>= purge_step``
+        (what a killed run logged after its last checkpoint, and logs again now), as it does
+        for ``SummaryWriter(purge_step=...)``: a ``SessionLog.START`` event at that step."""
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         name = f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}"
         self._file = open(run_dir / name, "wb")  # noqa: SIM115 (closed in close())
         self._writer = RecordWriter(self._file)
         self._write(event_pb2.Event(wall_time=time.time(), file_version="brain.Event:2"))
+        if purge_step is not None:
+            start = event_pb2.SessionLog(status=event_pb2.SessionLog.START)
+            self._write(event_pb2.Event(wall_time=time.time(), step=purge_step, session_log=start))
 
     def _write(self, event: event_pb2.Event) -> None:
         self._writer.write(event.SerializeToString())

@@ -90,6 +90,15 @@ class TrainingMetrics:
             in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
             self._dq[:, 1:] += per_sample.unsqueeze(1) * in_phase  # [3, P, B, n]
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The accumulators of the current window and the running episodes, for a checkpoint."""
+        names = ("_return", "_length", "_episode_sums", "_dq")
+        return {name.lstrip("_"): getattr(self, name).clone() for name in names}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        for name, value in state.items():
+            getattr(self, f"_{name}").copy_(value)
+
     def pop_window(self, steps: int) -> list[dict[str, float]]:
         """Averages over the ``steps`` joint steps recorded since the last call, per run, then
         starts a new window."""

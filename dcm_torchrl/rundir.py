@@ -1,7 +1,8 @@
 """A run directory: where a training run's files go, and what its ``summary.json`` says.
 
 A run directory holds the TensorBoard events, ``summary.json`` (the learning curves and final
-numbers), ``qtable.pt`` (the final tables) and the resolved ``config.yaml``, each written
+numbers), ``qtable.pt`` (the final tables), the resolved ``config.yaml``, ``checkpoints/``
+(:mod:`dcm_torchrl.checkpoint`) and train.py's ``.hydra/`` record, each file written
 atomically (:mod:`dcm_torchrl.io`). Independent runs trained in one process (``runs=R``) each get
 the directory a single run with their seed would get (``log_runs=separate``), or share one with
 mean and spread over runs (``log_runs=aggregate``). The trainer produces the numbers; this module
@@ -20,12 +21,13 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from dcm_torchrl.config import TrainConfig
+from dcm_torchrl.errors import RunDirectoryBusy, RunExists
 from dcm_torchrl.io import save_torch, write_json, write_text
 from dcm_torchrl.metrics import success_metric
 from dcm_torchrl.stats import final_value, mean_std
 
-#: Files a run writes; :func:`prepare_run_dir` moves them aside before a rerun.
-RUN_FILES = ("summary.json", "qtable.pt", "config.yaml")
+#: Files and directories a run writes; :func:`prepare_run_dir` moves them aside before a rerun.
+RUN_FILES = ("summary.json", "qtable.pt", "config.yaml", ".hydra", "checkpoints")
 #: Where a rerun keeps the last complete run of its directory until it completes itself.
 PREVIOUS = "previous"
 MOVING_ASIDE = ".previous.partial"  # the move into PREVIOUS, until it is whole
@@ -55,7 +57,7 @@ def prepare_run_dir(run_dir: Path, exists: str) -> None:
     """
     old, moving, previous = _artefacts(run_dir), run_dir / MOVING_ASIDE, run_dir / PREVIOUS
     if old and exists == "error":
-        raise FileExistsError(
+        raise RunExists(
             f"run directory {run_dir} already holds a run ({old[0].name}); "
             "pass exists=overwrite or choose another seed/config"
         )
@@ -67,7 +69,7 @@ def prepare_run_dir(run_dir: Path, exists: str) -> None:
         os.replace(moving, previous)
     else:
         for f in old:
-            f.unlink()
+            shutil.rmtree(f) if f.is_dir() else f.unlink()
 
 
 def finish_run_dir(run_dir: Path) -> None:
@@ -101,7 +103,7 @@ def locked_run_dir(run_dir: Path):
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "another process"
-            raise RuntimeError(
+            raise RunDirectoryBusy(
                 f"run directory {run_dir} is being written by another training ({holder}); "
                 "wait for it to finish or choose another hydra.run.dir"
             ) from None
@@ -130,10 +132,20 @@ def write_config(run_dir: Path, config: dict) -> None:
     write_text(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config)))
 
 
-def write_results(run_dir: Path, table_state: dict, summary: dict) -> None:
-    """The run's final files: its tables, then its summary (the summary marks a run as done)."""
-    save_torch(run_dir / "qtable.pt", table_state)
-    write_json(run_dir / "summary.json", summary)
+def write_results(run_dir: Path, table_state: dict, summary: dict) -> list[str]:
+    """The run's final files: its tables, then its summary (the summary marks a run as done).
+
+    Each is written on its own: one that cannot be written (a full disk) is named in the list
+    returned, ``"<file>: <why>"``, and does not stop the other.
+    """
+    failed = []
+    for name, write in (("qtable.pt", save_torch), ("summary.json", write_json)):
+        data = table_state if name == "qtable.pt" else summary
+        try:
+            write(run_dir / name, data)
+        except OSError as error:
+            failed.append(f"{run_dir / name}: {error.strerror or error}")
+    return failed
 
 
 def run_summary(

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from dcm_torchrl.compose import CONFIG_DIR, register_configs  # CONFIG_DIR: re-exported here
 
-__all__ = ["CONFIG_DIR", "main", "run"]
+__all__ = ["CONFIG_DIR", "hydra_record", "main", "resume", "run"]
 
 # A side effect at import, on purpose: @hydra.main composes the config before it calls `main`,
 # so the schemas (`defaults: [<name>_schema]` in conf/) must be in Hydra's ConfigStore before
@@ -22,29 +22,67 @@ register_configs()
 
 
 def run(cfg: DictConfig) -> dict:
-    """Validates the composed config, trains, and returns the run summary."""
+    """Validates the composed config, trains (or resumes), and returns the run summary."""
     from dcm_torchrl.config import validated
     from dcm_torchrl.trainer import Trainer
 
     config = validated(cfg)  # dataclasses: __post_init__ validates every value, no unknown key
     hydra_cfg = HydraConfig.get()
+    if config.resume is not None:
+        return resume(config, list(hydra_cfg.overrides.task))
     run_dir = Path(hydra_cfg.runtime.output_dir)
     return Trainer(config).train(
         run_dir,
         variant=hydra_cfg.job.override_dirname,
         env_label=hydra_cfg.runtime.choices.get("env"),
+        record=hydra_record(cfg, hydra_cfg),
     )
+
+
+def resume(config, overrides: list[str]) -> dict:
+    """``resume=<dir>``: the run of ``<dir>``'s latest checkpoint, continued in ``<dir>``.
+
+    The run's config is the checkpoint's. The command line may change only what changes no
+    number the run computes (``total_steps`` to train longer, ``progress``, ...); any other
+    override is refused, naming it.
+    """
+    from dcm_torchrl.checkpoint import RESUMABLE_CHANGES, config_from_checkpoint, load
+    from dcm_torchrl.trainer import Trainer
+
+    payload = load(config.resume)
+    changes = {}
+    for override in overrides:
+        key = override.lstrip("+~").split("=", 1)[0]
+        changes[key] = getattr(config, key) if key in RESUMABLE_CHANGES else override
+    trainer = Trainer(config_from_checkpoint(payload, changes))
+    trainer.load_state_dict(payload)
+    return trainer.train()
+
+
+def hydra_record(cfg: DictConfig, hydra_cfg) -> dict[str, str]:
+    """The ``.hydra/`` files Hydra itself would write (its ``output_subdir`` is null in
+    conf/config.yaml): the composed config, Hydra's config and the overrides, unresolved."""
+    overrides = OmegaConf.create(list(hydra_cfg.overrides.task))
+    return {
+        ".hydra/config.yaml": OmegaConf.to_yaml(cfg),
+        ".hydra/hydra.yaml": OmegaConf.to_yaml(OmegaConf.create({"hydra": hydra_cfg})),
+        ".hydra/overrides.yaml": OmegaConf.to_yaml(overrides),
+    }
 
 
 @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> float:
+    from dcm_torchrl.errors import Refused
     from dcm_torchrl.signals import RunStopped
 
     try:
         summary = run(cfg)
     except RunStopped as stop:  # a signal, or on_divergence=stop: the run's files are written
-        print(stop.report(cfg.total_steps), file=sys.stderr)
+        print(stop.report(), file=sys.stderr)
         sys.exit(stop.exit_code)
+    except Refused as error:  # a bad value, a taken directory, resume=<dir> of no run, ...
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
     # Returned so that Hydra sweepers (e.g. Optuna) can optimise the final success rate.
     return summary["final"][summary["success_metric"]]
 

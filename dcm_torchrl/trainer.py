@@ -15,13 +15,17 @@ One iteration, for all runs, environments and robots at once::
     reset the environments that are done (partial reset, no host sync)
 
 Logging happens every ``log_interval`` steps, off the hot path. A run directory holds the
-TensorBoard events, ``summary.json`` (the learning curve and final numbers), ``qtable.pt`` and the
-resolved ``config.yaml``; all are written atomically, and Ctrl-C still writes them.
+TensorBoard events, ``summary.json`` (the learning curve and final numbers), ``qtable.pt``, the
+resolved ``config.yaml`` and ``checkpoints/`` (:mod:`dcm_torchrl.checkpoint`; every
+``checkpoint_interval`` steps, at the end and on a signal); all are written atomically, and
+SIGINT, SIGTERM and SIGHUP still write them. ``Trainer.from_checkpoint(run_dir).train()`` (or
+``python train.py resume=<run dir>``) continues a run bit for bit (docs/reliability.md).
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import signal
 import time
@@ -31,12 +35,15 @@ from pathlib import Path
 
 import torch
 
+from dcm_torchrl import checkpoint
 from dcm_torchrl.algorithms import build_learner, reference_table
 from dcm_torchrl.compiled import compile_step
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
 from dcm_torchrl.evaluation import GreedyEvaluator
+from dcm_torchrl.io import write_text
 from dcm_torchrl.logging import ScalarWriter
+from dcm_torchrl.memory import check_fits
 from dcm_torchrl.metrics import TrainingMetrics, success_metric
 from dcm_torchrl.rundir import (
     aggregate_summary,
@@ -48,7 +55,7 @@ from dcm_torchrl.rundir import (
     write_config,
     write_results,
 )
-from dcm_torchrl.signals import Diverged, Interrupted, RunStopped, stop_on_signals
+from dcm_torchrl.signals import Diverged, Interrupted, RunStopped, WritesFailed, stop_on_signals
 from dcm_torchrl.stats import mean_std_by_key
 
 #: Seed offsets of the action-selection and evaluation generators, so that no two share a stream.
@@ -69,6 +76,7 @@ class Trainer:
     """Builds env + learner from a :class:`TrainConfig` and runs the loop."""
 
     def __init__(self, cfg: TrainConfig):
+        check_fits(cfg)  # before anything is allocated: a size error names the sizes
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         self.n_runs = R = cfg.runs
@@ -111,6 +119,8 @@ class Trainer:
             eval_env.adopt_layout(self.env)
             self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
         self._reference_eval: list[dict[str, float]] | None = None
+        self._resumed: dict | None = None  # the trainer part of a loaded checkpoint
+        self._wall_before = 0.0  # wall time of the run before it was resumed
         self._joint_step = self.joint_step
         self._window_steps = 0  # steps recorded in the metrics since the last window
         self.learner.policy.generator_for(self.env.num_envs)  # its keys, before any tracing
@@ -157,45 +167,83 @@ class Trainer:
         return t
 
     def train(
-        self, run_dir: str | Path | None = None, variant: str = "", env_label: str | None = None
+        self,
+        run_dir: str | Path | None = None,
+        variant: str = "",
+        env_label: str | None = None,
+        record: dict[str, str] | None = None,
     ) -> dict:
-        """Runs ``total_steps`` joint steps, logging to ``run_dir`` (nothing is written if None).
+        """Runs the joint steps up to ``total_steps``, logging to ``run_dir`` (nothing is
+        written if None, unless the trainer was loaded from a checkpoint: then its run's).
 
         ``variant`` names what sets this run apart from its algorithm's defaults (Hydra's
         override dirname, e.g. ``"algo.waiting=learn"``); comparisons group runs by it.
         ``env_label`` names the env config (e.g. ``box_pushing_rooms``; default ``env.name``).
+        ``record``: files (path relative to ``run_dir`` -> text) that say how the run was
+        launched (train.py's ``.hydra/``), written once the directory is this run's. A resumed
+        run keeps its variant, label and record.
 
         Returns the summary of run 0 (``runs=1``, or ``log_runs=separate``) or of the aggregate;
         :attr:`summaries` holds every summary written.
         """
-        self.env_label = env_label or self.cfg.env.name
+        if self._resumed is not None:
+            variant, env_label = self._resumed["variant"], self._resumed["env_label"]
+            run_dir = self._resumed["run_dir"] if run_dir is None else run_dir
+            record = None
+        self.variant, self.env_label = variant, env_label or self.cfg.env.name
         cfg = self.cfg
         run_dir = Path(run_dir) if run_dir is not None else None
         separate = cfg.log_runs == "separate" or self.n_runs == 1
         dirs = (run_dirs(run_dir, cfg) if separate else [run_dir]) if run_dir is not None else []
-        with contextlib.ExitStack() as held, stop_on_signals():
+        with contextlib.ExitStack() as held, stop_on_signals() as latch:
             for d in dirs:  # a second training into the same directory is refused
                 held.enter_context(locked_run_dir(d))
-            stopped_by = self._train(dirs, separate, variant)
+            stopped_by = self._train(dirs, separate, latch, run_dir, record)
         if stopped_by is not None:
             stopped_by.step, stopped_by.run_dirs = self.step_count, tuple(dirs)
+            stopped_by.total_steps = self.cfg.total_steps
             raise stopped_by
         return self.summaries[0]
 
-    def _train(self, dirs: list[Path], separate: bool, variant: str) -> RunStopped | None:
-        """The loop and the final writes; returns how it was stopped early, if it was."""
-        cfg = self.cfg
+    def _start(self, dirs: list[Path], separate: bool, run_dir, record) -> list[ScalarWriter]:
+        """The run's directories made ready and its writers opened.
+
+        A new run sets the old one aside (``previous/``), writes its config and records; a
+        resumed run writes a new event file whose start drops what the killed process logged
+        after its checkpoint (``purge_step``)."""
+        resumed = self._resumed is not None
         writers = []
         for r, d in enumerate(dirs):
-            prepare_run_dir(d, cfg.exists)
-            write_config(d, self._config_dict(r if separate else None))
-            writers.append(ScalarWriter(d))
-        progress = _progress_bar(cfg.total_steps, cfg.progress)
+            if not resumed:
+                prepare_run_dir(d, self.cfg.exists)
+                write_config(d, self._config_dict(r if separate else None))
+                if r > 0:
+                    checkpoint.point_to_batch(d, dirs[0])
+            writers.append(ScalarWriter(d, purge_step=self.step_count + 1 if resumed else None))
+        for name, text in (record or {}).items():
+            write_text(Path(run_dir) / name, text)
+        return writers
+
+    def _train(self, dirs, separate: bool, latch, run_dir, record) -> RunStopped | None:
+        """The loop and the final writes; returns how it was stopped early, if it was.
+
+        Each iteration (a step, its logging, evaluation and checkpoint) runs with signals
+        deferred (``latch``), so that a signal stops the run between two steps and the state a
+        checkpoint holds is one the uninterrupted run also passes through."""
+        cfg = self.cfg
+        latch.deferring = True  # a signal now stops the run at the first step's end
+        # A refusal (exists=error) happens here, before anything is written.
+        writers = self._start(dirs, separate, run_dir, record)
+        progress = _progress_bar(cfg.total_steps, cfg.progress, self.step_count)
         stopped_by = None
+        consistent = True  # whether the state is between two steps (a checkpoint may be taken)
         start = window_start = time.perf_counter()
         window_start_steps = self._window_steps
         try:
+            latch.check()
             while self.step_count < cfg.total_steps:
+                latch.deferring = True
+                consistent = False
                 self.train_step()
                 if self.step_count % cfg.log_interval == 0 or self.step_count == cfg.total_steps:
                     now = time.perf_counter()
@@ -210,28 +258,150 @@ class Trainer:
                     window_start, window_start_steps = time.perf_counter(), self._window_steps
                 elif progress is not None and self.step_count % 100 == 0:
                     progress.update(100)
-        except KeyboardInterrupt as stop:  # Ctrl-C, SIGTERM, SIGHUP: write what there is
-            stopped_by = stop if isinstance(stop, Interrupted) else Interrupted(signal.SIGINT)
-        except Diverged as stop:  # on_divergence=stop: every run's Q is NaN or inf
+                consistent = True
+                if self._checkpoint_due() and dirs:
+                    self._save_checkpoint(dirs[0], start, failed=None)
+                latch.deferring = False
+                latch.check()
+        except Interrupted as stop:  # SIGINT, SIGTERM, SIGHUP: between two steps
             stopped_by = stop
+        except KeyboardInterrupt:  # Python's own Ctrl-C (no handler here): maybe mid-step
+            stopped_by, consistent = Interrupted(signal.SIGINT), False
+        except Diverged as stop:  # on_divergence=stop: every run's Q is NaN or inf
+            stopped_by = stop  # no checkpoint of a diverged state: the last good one stays
+        except BaseException:
+            consistent = False  # an error: write what there is, but no checkpoint of it
+            raise
         finally:
-            if progress is not None:
-                progress.close()
-            wall = time.perf_counter() - start
-            interrupted = isinstance(stopped_by, Interrupted)
-            per_run = [self._summary(wall, interrupted, variant, r) for r in range(self.n_runs)]
-            if separate:
-                self.summaries = per_run
-            else:
-                config = self._config_dict()
-                self.summaries = [aggregate_summary(per_run, cfg.seed, self.run_seeds, config)]
-            for r, d in enumerate(dirs):
-                writers[r].close()
-                state = self.learner.run_state(r if separate else None)
-                write_results(d, state, self.summaries[r])
-                if self.summaries[r]["completed"]:
-                    finish_run_dir(d)  # the run it replaces (previous/) goes only now
+            stopped_by = self._finish(
+                dirs, separate, writers, progress, start, stopped_by, consistent
+            )
         return stopped_by
+
+    def _finish(self, dirs, separate, writers, progress, start, stopped_by, consistent):
+        """The final files: checkpoint, tables and summaries, each on its own, so that a file
+        that cannot be written (a full disk) costs only that file; they are named."""
+        cfg = self.cfg
+        if progress is not None:
+            progress.close()
+        interrupted = isinstance(stopped_by, Interrupted)
+        per_run = [
+            self._summary(self._wall_time(start), interrupted, self.variant, r)
+            for r in range(self.n_runs)
+        ]
+        if separate:
+            self.summaries = per_run
+        else:
+            config = self._config_dict()
+            self.summaries = [aggregate_summary(per_run, cfg.seed, self.run_seeds, config)]
+        failed: list[str] = []
+        resumable = False
+        if dirs and consistent and not isinstance(stopped_by, Diverged):
+            resumable = self._save_checkpoint(dirs[0], start, failed)
+        for r, d in enumerate(dirs):
+            if r < len(writers):
+                writers[r].close()
+            state = self.learner.run_state(r if separate else None)
+            failed_here = write_results(d, state, self.summaries[r])
+            failed += failed_here
+            if self.summaries[r]["completed"] and not failed_here:
+                finish_run_dir(d)  # the run it replaces (previous/) goes only now
+        if stopped_by is None and failed:
+            stopped_by = WritesFailed()
+        if stopped_by is not None:
+            stopped_by.resumable = resumable and self.step_count < cfg.total_steps
+            stopped_by.failed_writes = tuple(failed)
+        return stopped_by
+
+    # ------------------------------------------------------------------ checkpoints
+    def _checkpoint_due(self) -> bool:
+        interval = self.cfg.checkpoint_interval
+        return (
+            interval > 0
+            and self.step_count % interval == 0
+            and (
+                self.step_count < self.cfg.total_steps  # the last one is written by _finish
+            )
+        )
+
+    def _wall_time(self, start: float) -> float:
+        return self._wall_before + time.perf_counter() - start
+
+    def _save_checkpoint(self, run_dir: Path, start: float, failed: list[str] | None) -> bool:
+        """Writes a checkpoint; a failure is named (in ``failed``, or warned about during
+        training, which goes on: the older checkpoints stay)."""
+        payload = self.state_dict(wall_time_s=self._wall_time(start), run_dir=run_dir)
+        try:
+            checkpoint.save(run_dir, payload, keep=self.cfg.checkpoint_keep)
+        except OSError as error:
+            name = checkpoint.checkpoint_dir(run_dir) / f"step_{self.step_count:010d}.pt"
+            message = f"{name}: {error.strerror or error}"
+            if failed is None:
+                warnings.warn(f"could not write the checkpoint {message}", stacklevel=2)
+            else:
+                failed.append(message)
+            return False
+        return True
+
+    def state_dict(self, wall_time_s: float = 0.0, run_dir: Path | None = None) -> dict:
+        """A checkpoint of the whole training (see :mod:`dcm_torchrl.checkpoint`)."""
+        evaluator = self.evaluator
+        return {
+            "format": checkpoint.FORMAT,
+            "package": checkpoint.PACKAGE,
+            "config": asdict(self.cfg),
+            "trainer": {
+                "step": self.step_count,
+                "window_steps": self._window_steps,
+                "histories": self.histories,
+                "eval_histories": self.eval_histories,
+                "diverged_at": self.diverged_at,
+                "reference_eval": self._reference_eval,
+                "wall_time_s": wall_time_s,
+                "variant": getattr(self, "variant", ""),
+                "env_label": getattr(self, "env_label", None),
+                "run_dir": None if run_dir is None else str(run_dir),
+            },
+            "learner": self.learner.training_state(),
+            "metrics": self.metrics.state_dict(),
+            "env": self.env.get_env_state(),
+            "eval_env": None if evaluator is None else evaluator.env.get_env_state(),
+            "evaluator": None if evaluator is None else evaluator.rng.get_state(),
+        }
+
+    def load_state_dict(self, payload: dict) -> None:
+        """Restores :meth:`state_dict` into this trainer, which must have been built from the
+        same config (the keys that differ are named otherwise)."""
+        checkpoint.check_compatible(payload, self.cfg)
+        saved = payload["trainer"]
+        self.step_count = int(saved["step"])
+        self._window_steps = int(saved["window_steps"])
+        self.histories = copy.deepcopy(saved["histories"])
+        self.eval_histories = copy.deepcopy(saved["eval_histories"])
+        self.diverged_at = list(saved["diverged_at"])
+        self._reference_eval = copy.deepcopy(saved["reference_eval"])
+        self._wall_before = float(saved["wall_time_s"])
+        self.learner.load_training_state(payload["learner"])
+        self.metrics.load_state_dict(payload["metrics"])
+        self.env.set_env_state(payload["env"])
+        if self.evaluator is not None:
+            self.evaluator.env.set_env_state(payload["eval_env"])
+            self.evaluator.rng.set_state(payload["evaluator"])
+        run_dir = saved["run_dir"]
+        if run_dir is None and payload.get("path"):
+            run_dir = str(Path(payload["path"]).parent.parent)
+        self._resumed = {**saved, "run_dir": run_dir}
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **changes) -> Trainer:
+        """The trainer of the run whose checkpoint is ``path`` (a run directory: its latest),
+        ready to :meth:`train` on. ``changes``: keys that change no computed number
+        (:data:`~dcm_torchrl.checkpoint.RESUMABLE_CHANGES`), e.g. ``total_steps`` to train
+        longer."""
+        payload = checkpoint.load(path)
+        trainer = cls(checkpoint.config_from_checkpoint(payload, changes))
+        trainer.load_state_dict(payload)
+        return trainer
 
     # ------------------------------------------------------------------ evaluation
     def reference_evaluation(self, run: int = 0) -> dict[str, float]:
@@ -363,9 +533,9 @@ class Trainer:
         )
 
 
-def _progress_bar(total: int, enabled: bool):
+def _progress_bar(total: int, enabled: bool, initial: int = 0):
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="step", dynamic_ncols=True, mininterval=0.5)
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, mininterval=0.5)

@@ -1,5 +1,7 @@
-"""Issue 12, items 3 and 4: a run stopped by a signal writes its files and says so in one line;
-a second training into the same directory is refused."""
+"""Issue 12, items 3, 4, 8 and 10 through real processes: a run stopped by a signal writes its
+files and a checkpoint and says so in one line; ``train.py resume=<dir>`` continues it bit for
+bit, also after SIGKILL; a second training into the same directory is refused; a refused
+command leaves the run it refused to touch as it was, ``.hydra/`` included."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import sys
 import time
 
 import pytest
+import torch
 from helpers import ROOT, config
 
 from dcm_torchrl.rundir import locked_run_dir
@@ -52,7 +55,8 @@ def test_a_signal_stops_the_run_with_its_files_written_and_one_line(tmp_path, si
     assert "Traceback" not in err
     name = signal.Signals(signum).name
     (line,) = [x for x in err.splitlines() if x.startswith("interrupted")]
-    assert line.startswith(f"interrupted by {name} at step ") and str(run_dir) in line
+    assert line.startswith("interrupted at step ") and f"({name}); resume with: " in line
+    assert line.endswith(f"python train.py resume={run_dir}")
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["interrupted"] and 0 < summary["steps"] < 3_000_000
     assert (run_dir / "qtable.pt").stat().st_size > 0
@@ -71,3 +75,92 @@ def test_a_second_writer_of_a_run_directory_is_refused(tmp_path):
         assert not (run_dir / "summary.json").exists() and not (run_dir / "config.yaml").exists()
     trainer = Trainer(config("robots=2", "total_steps=20", "log_interval=10", "progress=false"))
     assert trainer.train(run_dir)["completed"]  # released: the directory can be written again
+
+
+RUN = ("robots=2", "num_envs=4", "total_steps=800", "log_interval=50", "eval_interval=250",
+       "eval_steps=50", "checkpoint_interval=150", "progress=false")  # fmt: skip
+
+
+def _files(run_dir) -> dict:
+    """The run directory's files, but the lock's holder and Hydra's (empty) log."""
+    return {p: p.read_bytes() for p in run_dir.rglob("*")
+            if p.is_file() and p.name not in (".lock", "train.log")}  # fmt: skip
+
+
+def _train_py(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def _stop_after_checkpoint(run_dir, process, signum, checkpoints=1, timeout=120.0):
+    """Sends ``signum`` once the run has written ``checkpoints`` periodic checkpoints."""
+    deadline = time.monotonic() + timeout
+    while len(list((run_dir / "checkpoints").glob("step_*.pt"))) < checkpoints:
+        assert process.poll() is None, process.communicate()
+        assert time.monotonic() < deadline, "no checkpoint written"
+        time.sleep(0.05)
+    process.send_signal(signum)
+    return process.communicate(timeout=120)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL])
+def test_train_py_resume_continues_a_stopped_run_bit_for_bit(tmp_path, signum):
+    """SIGTERM writes a checkpoint of the step it stops at; SIGKILL writes nothing, and the run
+    resumes from its last periodic checkpoint (TensorBoard drops what was logged after it).
+    Either way the tables, curves and scalars equal those of the run trained in one go."""
+    from test_checkpoints import curves, scalars
+
+    run_dir = tmp_path / "run"
+    process = _train_py(*RUN, f"hydra.run.dir={run_dir}")
+    _, err = _stop_after_checkpoint(run_dir, process, signum, checkpoints=2)
+    assert process.returncode == (128 + signum if signum != signal.SIGKILL else -signum), err
+    resumed = _train_py(f"resume={run_dir}")
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    assert "Traceback" not in err
+
+    alone = Trainer(config(*RUN))
+    alone.train(tmp_path / "alone")
+    table = torch.load(run_dir / "qtable.pt", weights_only=True)["table"]
+    assert torch.equal(table, alone.learner.q_table.table.detach())
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["completed"] and not summary["interrupted"]
+    assert curves(summary["history"]) == curves(alone.history)
+    assert curves(summary["eval_history"]) == curves(alone.eval_history)
+    assert scalars(run_dir) == scalars(tmp_path / "alone")
+
+
+def test_resume_refuses_a_change_and_a_missing_run_in_one_line(tmp_path):
+    run_dir = tmp_path / "run"
+    Trainer(config(*RUN, "total_steps=100")).train(run_dir)
+    before = _files(run_dir)
+    for args, message in [
+        ((f"resume={run_dir}", "robots=4"), "error: resume continues a run as it was configured; "
+         "robots would change it"),
+        ((f"resume={tmp_path / 'none'}",), f"error: resume={tmp_path / 'none'}: no such run"),
+        ((f"resume={run_dir / 'qtable.pt'}",), "qtable.pt is not a dcm_torchrl checkpoint"),
+    ]:  # fmt: skip
+        process = _train_py(*args)
+        _, err = process.communicate(timeout=120)
+        assert process.returncode == 2 and "Traceback" not in err, err
+        assert message in err
+    assert not (tmp_path / "none").exists()
+    assert _files(run_dir) == before
+
+
+def test_a_refused_command_leaves_the_run_and_its_hydra_record_as_they_were(tmp_path):
+    """exists=error refuses a directory that holds a run: one line, exit status 2, and nothing
+    of the run changes, its .hydra/ record included (train.py writes .hydra/ itself, once the
+    directory is the new run's)."""
+    run_dir = tmp_path / "run"
+    first = _train_py("robots=2", "total_steps=50", "progress=false", f"hydra.run.dir={run_dir}")
+    assert first.wait(timeout=120) == 0
+    record = (run_dir / ".hydra" / "overrides.yaml").read_text()
+    assert "total_steps=50" in record and "robots=2" in record
+    before = _files(run_dir)
+    refused = _train_py("robots=2", "total_steps=60", "progress=false", "exists=error",
+                        f"hydra.run.dir={run_dir}")  # fmt: skip
+    _, err = refused.communicate(timeout=120)
+    assert refused.returncode == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(f"error: run directory {run_dir} already holds")
+    assert _files(run_dir) == before

@@ -62,7 +62,7 @@ def test_train_py_writes_a_complete_run(tmp_path, train_py):
     assert "robots: 2" in (run_dir / "config.yaml").read_text()
 
 
-def test_default_layout_and_overwrite(tmp_path, train_py):
+def test_default_layout_and_overwrite(tmp_path, train_py, capsys):
     args = [
         "robots=1",
         "num_envs=2",
@@ -83,14 +83,17 @@ def test_default_layout_and_overwrite(tmp_path, train_py):
     assert (
         len(list(run_dir.glob("events.out.tfevents.*"))) == 1
     )  # the first run's events were replaced
-    with pytest.raises(FileExistsError, match="already holds a run"):
+    with pytest.raises(SystemExit) as refused:  # one line, no traceback, exit status 2
         train_py(*args, "exists=error", cwd=tmp_path)
+    assert refused.value.code == 2
+    assert capsys.readouterr().err.startswith(f"error: run directory {run_dir} already holds a run")
 
 
-def test_bad_value_fails_before_training(tmp_path, train_py):
-    with pytest.raises(ValueError) as err:
+def test_bad_value_fails_before_training(tmp_path, train_py, capsys):
+    with pytest.raises(SystemExit) as refused:
         train_py("algo.alpha=2", cwd=tmp_path)
-    assert "algo.alpha=2.0 is not allowed; it must be in (0, 1]" in str(err.value)
+    assert refused.value.code == 2
+    assert capsys.readouterr().err == "error: algo.alpha=2.0 is not allowed; it must be in (0, 1]\n"
     # Hydra made the run directory; nothing of a run was written into it.
     assert not list(tmp_path.rglob("summary.json")) and not list(tmp_path.rglob("events.*"))
     assert not list(tmp_path.rglob("qtable.pt"))

@@ -175,6 +175,19 @@ class MultiRobotGridEnv(EnvBase):
         config = dataclasses.replace(config if config is not None else cls.Config(), **options)
         return config, run
 
+    @classmethod
+    def count_states(cls, config) -> int:
+        """``S``, the local states per robot (the rows of a robot's table) of a task config,
+        computed without building the env: the constructor and the up-front memory check
+        (:mod:`dcm_torchrl.memory`) both take it from here."""
+        raise NotImplementedError
+
+    @classmethod
+    def count_features(cls, config) -> int:
+        """``F``, the features per robot under ``encoding="features"``, without building the env
+        (what :attr:`n_features` reads off the spec once built)."""
+        raise NotImplementedError(f"{cls.__name__} has no feature encoding")
+
     # ------------------------------------------------------------------ task hooks
     def _spawn(self) -> State:
         """A fresh start state for every environment (drawn from ``self.rng`` at its clock).

@@ -108,7 +108,8 @@ class BoxPushingEnv(MultiRobotGridEnv):
         self.map = parse_layout(config.layout)
         H, W = self.map.height, self.map.width
         self.n_cells = H * W
-        self.waiting_state = 2 * self.n_cells
+        n_states = self.count_states(config)
+        self.waiting_state = n_states - 1  # the last index, after the search and push parts
         self.step_reward = float(config.step_reward)
         self.bump_reward = float(config.bump_reward)
         self.find_reward = float(config.find_reward)
@@ -121,7 +122,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         super().__init__(
             height=H,
             width=W,
-            n_states=2 * self.n_cells + 1,
+            n_states=n_states,
             max_steps=config.max_steps,
             encoding=config.encoding,
             **run,
@@ -143,6 +144,16 @@ class BoxPushingEnv(MultiRobotGridEnv):
         self.start_position = grid.cell_position(
             torch.tensor(self.map.start, device=self.device), W
         )  # [2]
+
+    @classmethod
+    def count_states(cls, config: BoxPushingConfig) -> int:
+        """``2 H W + 1``: a search state per cell, a push state per box cell, one waiting state."""
+        grid_map = parse_layout(config.layout)
+        return 2 * grid_map.height * grid_map.width + 1
+
+    @classmethod
+    def count_features(cls, config: BoxPushingConfig) -> int:
+        return cls.N_FEATURES
 
     # ------------------------------------------------------------------ hooks
     def _extra_specs(self) -> dict:
@@ -295,6 +306,23 @@ class BoxPushingEnv(MultiRobotGridEnv):
         self._draw_home = True
         if self._state is not None:
             self._reset_where(None)
+
+    def get_env_state(self) -> dict:
+        """Adds the box's layout bookkeeping: whether the next full reset draws a new box, and
+        the cells an evaluation env adopted."""
+        return {
+            **super().get_env_state(),
+            "draw_home": self._draw_home,
+            "fixed_home": self._fixed_home,
+        }
+
+    def set_env_state(self, saved: dict) -> None:
+        """Restores :meth:`get_env_state`'s output (or a hand-made ``state``/``rng`` pair, as
+        tests place robots: the layout bookkeeping then stays as it is)."""
+        super().set_env_state(saved)
+        self._draw_home = bool(saved.get("draw_home", self._draw_home))
+        fixed = saved.get("fixed_home", self._fixed_home)
+        self._fixed_home = None if fixed is None else fixed.to(self.device)
 
     def box_home(self, run: int = 0) -> int:
         """The box's cell (flat index) of run ``run`` (its first environment)."""

@@ -92,19 +92,29 @@ class MovingTargetEnv(MultiRobotGridEnv):
         self.bump_reward = float(config.bump_reward)
         self.grab_reward = float(config.grab_reward)
         self.target_moves = bool(config.target_moves)
-        n_cells = grid_size * grid_size
-        if observation == "relative":
-            self.holding_state = (2 * grid_size - 1) ** 2
-        else:
-            self.holding_state = n_cells * n_cells
+        n_states = self.count_states(config)
+        self.holding_state = n_states - 1  # the last index
         super().__init__(
             height=grid_size,
             width=grid_size,
-            n_states=self.holding_state + 1,
+            n_states=n_states,
             max_steps=config.max_steps,
             encoding=config.encoding,
             **run,
         )
+
+    @classmethod
+    def count_states(cls, config: MovingTargetConfig) -> int:
+        """``(2 G - 1)^2`` offsets (relative) or ``G^4`` cell pairs (absolute), plus the holding
+        state."""
+        G = config.grid_size
+        searching = (2 * G - 1) ** 2 if config.observation == "relative" else (G * G) ** 2
+        return searching + 1
+
+    @classmethod
+    def count_features(cls, config: MovingTargetConfig) -> int:
+        """3 (relative: offset, holding) or 7 (absolute: both cells, offset, holding)."""
+        return 3 if config.observation == "relative" else 7
 
     # ------------------------------------------------------------------ hooks
     def _extra_specs(self) -> dict:

@@ -194,6 +194,14 @@ class _ActionSelector(TensorDictModuleBase):
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
+    def clock_state(self) -> dict:
+        """Where the random streams are (their keys follow from the seeds and the batch size;
+        the exploration value from the step, through :meth:`set_step`)."""
+        return {"counter": self.rng.counter}
+
+    def load_clock_state(self, state: dict) -> None:
+        self.rng.counter = int(state["counter"])
+
     def set_step(self, step: int) -> None:
         """Moves the exploration parameter along its schedule (called once per training step)."""
         if self.schedule is not None:
