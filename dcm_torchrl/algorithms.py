@@ -122,11 +122,15 @@ def _learner(
         )
     q_table = _table(env, init=cfg.init_q, dtype=dtype)
     loss = loss_class(q_table, *loss_args, **options)
+    alpha = cfg.alpha if alpha is None else alpha
+    schedule = None
+    if cfg.alpha_final is not None and cfg.alpha_anneal_steps > 0:
+        final = cfg.alpha_final * alpha / cfg.alpha  # the same decay for VDN's alpha / n
+        schedule = Schedule(
+            alpha, final, cfg.alpha_anneal_steps, "geometric", cfg.alpha_anneal_start
+        )
     update = TabularQUpdate(
-        loss,
-        alpha=cfg.alpha if alpha is None else alpha,
-        beta=cfg.beta,
-        duplicates=env.envs_per_run > 1,
+        loss, alpha=alpha, beta=cfg.beta, duplicates=env.envs_per_run > 1, schedule=schedule
     )
     return TabularLearner(q_table, loss, update, policy)
 

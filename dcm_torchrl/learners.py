@@ -90,6 +90,10 @@ class Learner(nn.Module):
         """``Q_i(s_i, .)`` ``[B, n, A]`` for local states ``[B, n]``."""
         raise NotImplementedError
 
+    def set_step(self, step: int) -> None:
+        """Moves every schedule (exploration; a step size) to training step ``step``."""
+        self.policy.set_step(step)
+
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         """Learns from one batched joint step (the lean path: no TensorDict).
 
@@ -163,6 +167,11 @@ class TabularLearner(Learner):
 
     def action_values(self, observation: torch.Tensor) -> torch.Tensor:
         return self.q_table(observation)  # [B, n, A]
+
+    def set_step(self, step: int) -> None:
+        super().set_step(step)
+        if hasattr(self.update_rule, "set_step"):
+            self.update_rule.set_step(step)
 
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         return self.update_rule.step(t)

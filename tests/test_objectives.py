@@ -410,3 +410,28 @@ def test_a_correlation_without_form_gives_the_same_targets(waiting):
     plain = DCMLoss(QTable(3, 5, 4), _MatrixOnly(matrix), gamma=0.9, waiting=waiting)
     (d_fast, u_fast), (d_plain, u_plain) = fast.td_error(*args), plain.td_error(*args)
     assert torch.allclose(d_fast, d_plain, atol=1e-5) and torch.equal(u_fast, u_plain)
+
+
+def test_step_size_decay_moves_alpha_and_beta_along_the_schedule():
+    """Issue 13: alpha_t = alpha (final / alpha)^(t / k) after a delay; beta scales with it.
+
+    One robot, Q(0, 1) = 1, reward 5, gamma 0.9, next max Q = 3: y = 7.7, delta = 6.7; at the
+    schedule's end alpha_t = 0.05, so Q(0, 1) = 1 + 0.05 * 6.7 = 1.335. A negative error moves
+    with beta * alpha_t / alpha = 0.1 * 0.1 = 0.01.
+    """
+    from dcm_torchrl.modules.exploration import Schedule
+
+    table, loss, _ = make([[[0.0, 1.0], [2.0, 3.0]]], gamma=0.9, alpha=0.5)
+    update = TabularQUpdate(
+        loss, alpha=0.5, beta=0.1, schedule=Schedule(0.5, 0.05, 10, "geometric", 4)
+    )
+    update.set_step(4)  # the delay: still alpha
+    assert update.current_alpha == pytest.approx(0.5)
+    update.set_step(9)  # half-way: the geometric mean
+    assert update.current_alpha == pytest.approx(0.5 * 0.1**0.5)
+    update.set_step(14)
+    assert update.current_alpha == pytest.approx(0.05)
+    update.step(transition([[0]], [[1]], [[5.0]], [[1]]))
+    assert table.table[0, 0, 1].item() == pytest.approx(1.0 + 0.05 * 6.7)
+    update.step(transition([[1]], [[0]], [[-10.0]], [[1]]))  # y = -10 + 2.7 = -7.3, delta -9.3
+    assert table.table[0, 1, 0].item() == pytest.approx(2.0 - 0.01 * 9.3)

@@ -112,13 +112,15 @@ class Schedule:
 
     ``kind="linear"`` interpolates the value (the usual choice for epsilon); ``"geometric"``
     interpolates its logarithm (for a temperature: 100 -> 1 spends as long above 10 as below).
-    ``steps=0`` or ``end=None`` means a constant ``start``.
+    ``steps=0`` or ``end=None`` means a constant ``start``. ``delay``: steps held at ``start``
+    before the annealing begins (e.g. a final low step-size phase).
     """
 
     start: float
     end: float | None = None
     steps: int = 0
     kind: str = "linear"
+    delay: int = 0
 
     def __post_init__(self):
         if self.kind not in ("linear", "geometric"):
@@ -132,7 +134,7 @@ class Schedule:
     def __call__(self, step: int) -> float:
         if self.end is None or self.steps <= 0:
             return self.start
-        frac = max(step / self.steps, 0.0)
+        frac = max((step - self.delay) / self.steps, 0.0)
         if frac >= 1.0:
             return self.end
         if self.kind == "linear":
@@ -231,6 +233,10 @@ class BoltzmannPolicy(_ActionSelector):
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         return self._draw(q, lambda rng: boltzmann_sample(q, self.value.tensor, rng))
 
+    def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
+        """:meth:`sample` at the current temperature from another stream (an evaluation's)."""
+        return boltzmann_sample(q, self.value.tensor, rng)
+
 
 class EpsilonGreedyPolicy(_ActionSelector):
     """Greedy with probability ``1 - epsilon``, uniform otherwise."""
@@ -242,3 +248,7 @@ class EpsilonGreedyPolicy(_ActionSelector):
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         return self._draw(q, lambda rng: epsilon_greedy_sample(q, self.value.tensor, rng))
+
+    def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
+        """:meth:`sample` at the current epsilon from another stream (an evaluation's)."""
+        return epsilon_greedy_sample(q, self.value.tensor, rng)

@@ -17,13 +17,19 @@ would be alone.
 **Hysteresis** (Matignon et al., 2007; the paper's reference [11]): with ``beta`` set, an entry
 whose mean TD error is negative moves with the smaller rate ``beta`` instead of ``alpha``, so a
 robot is slow to unlearn a good action after a teammate's exploratory miscoordination.
+
+**Step-size decay.** With a ``schedule`` the rates at step ``t`` are ``alpha_t`` and
+``beta * alpha_t / alpha``: the TD errors are scaled by ``alpha_t / alpha`` (a 0-dim device
+value, so that a compiled step does not recompile as it changes). Why decay at all: with a
+constant alpha near 1 each entry is roughly its last target, and DCM's targets mix in the other
+robots' values, so the final table holds whatever situation wrote each entry last.
 """
 
 from __future__ import annotations
 
 import torch
 
-from dcm_torchrl.compiled import opaque_when_compiled
+from dcm_torchrl.compiled import DeviceValue, opaque_when_compiled
 from dcm_torchrl.modules.qtable import QTable
 from dcm_torchrl.transition import Transition
 
@@ -37,13 +43,20 @@ class TabularQUpdate:
         alpha: learning rate in ``(0, 1]``.
         beta: learning rate for negative TD errors (hysteretic learning); ``None``: ``alpha``.
             Both come validated from the algorithm's config dataclass.
+        schedule: the step size along training (a ``Schedule`` starting at ``alpha``), or None
+            for a constant one; :meth:`set_step` moves it.
         duplicates: whether several samples of one step can hit one entry (more than one
             environment per run). False spares the table-sized scratch memory of the mean
             rule; it is allocated on first need anyway.
     """
 
     def __init__(
-        self, loss_module, alpha: float, beta: float | None = None, duplicates: bool = True
+        self,
+        loss_module,
+        alpha: float,
+        beta: float | None = None,
+        duplicates: bool = True,
+        schedule=None,
     ):
         table = loss_module.q_network
         if not isinstance(table, QTable):
@@ -52,6 +65,8 @@ class TabularQUpdate:
         self.table = table
         self.alpha = float(alpha)
         self.beta = None if beta is None else float(beta)
+        self.schedule = schedule
+        self._scale = DeviceValue(1.0, table.table.device) if schedule is not None else None
         # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts),
         # table-sized, so not allocated when no entry can repeat (one env per run).
         self._counts = self._sums = None
@@ -64,6 +79,15 @@ class TabularQUpdate:
         self._counts = torch.zeros(size, dtype=table.dtype, device=table.device)
         sums_size = size if self.beta is not None else 0  # only hysteresis sums the errors
         self._sums = torch.zeros(sums_size, dtype=table.dtype, device=table.device)
+
+    def set_step(self, step: int) -> None:
+        """Moves the step size along its schedule (once per training step)."""
+        if self.schedule is not None:
+            self._scale.set(self.schedule(step) / self.alpha)
+
+    @property
+    def current_alpha(self) -> float:
+        return self.alpha if self._scale is None else self.alpha * self._scale.host
 
     @torch.no_grad()
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
@@ -84,6 +108,8 @@ class TabularQUpdate:
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
+        if self._scale is not None:  # alpha_t / alpha
+            delta = delta * self._scale.tensor.to(delta.dtype)
         weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
         samples = (index.reshape(-1), q_taken.reshape(-1), delta.reshape(-1), weight)  # [B*n]
         if t.observation.shape[0] == self.table.n_runs:  # one env per run: no entry repeats
