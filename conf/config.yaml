@@ -23,6 +23,7 @@ log_interval: 500
 eval_interval: 2000
 eval_steps: 1000
 eval_envs: 16
+eval_sample: true
 progress: true
 exists: overwrite
 

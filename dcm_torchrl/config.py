@@ -64,11 +64,21 @@ class TabularQConfig:
     waiting_reward: float = -1.0  # a waiting robot's reward under waiting=learn
     init_q: float = 0.0  # initial value of every table entry
     beta: float | None = None  # hysteresis: the rate of negative TD errors (None: alpha)
+    # step-size decay: alpha (and beta) shrink geometrically to alpha_final over
+    # alpha_anneal_steps, starting at step alpha_anneal_start (None: a constant alpha)
+    alpha_final: float | None = None
+    alpha_anneal_steps: int = 0
+    alpha_anneal_start: int = 0
 
     def __post_init__(self):
-        _check(
-            0.0 < self.alpha <= 1.0, f"algo.alpha={self.alpha} is not allowed; it must be in (0, 1]"
-        )
+        for key in ("alpha", "alpha_final"):
+            value = getattr(self, key)
+            _check(
+                value is None or 0.0 < value <= 1.0,
+                f"algo.{key}={value} is not allowed; it must be in (0, 1]",
+            )
+        _check_at_least("algo.alpha_anneal_steps", self.alpha_anneal_steps, 0)
+        _check_at_least("algo.alpha_anneal_start", self.alpha_anneal_start, 0)
         _check(
             0.0 <= self.gamma < 1.0, f"algo.gamma={self.gamma} is not allowed; it must be in [0, 1)"
         )
@@ -248,6 +258,7 @@ class TrainConfig:
     eval_interval: int = 2000  # steps between greedy evaluations (0: none)
     eval_steps: int = 1000  # joint steps of one greedy evaluation
     eval_envs: int = 16  # environments of the evaluation env
+    eval_sample: bool = True  # also evaluate the exploration policy (frozen), under eval/sample/
     progress: bool = True  # show a progress bar
     exists: str = "overwrite"  # an existing run directory: overwrite | error
     # stop: end the run (files written, exit status 3) once every run's Q is not finite | continue

@@ -27,7 +27,7 @@ from dcm_torchrl.metrics import success_metric
 from dcm_torchrl.stats import final_value, mean_std
 
 #: Files and directories a run writes; :func:`prepare_run_dir` moves them aside before a rerun.
-RUN_FILES = ("summary.json", "qtable.pt", "config.yaml", ".hydra", "checkpoints")
+RUN_FILES = ("summary.json", "qtable.pt", "config.yaml", ".hydra", "checkpoints", "evaluation.json")
 #: Where a rerun keeps the last complete run of its directory until it completes itself.
 PREVIOUS = "previous"
 MOVING_ASIDE = ".previous.partial"  # the move into PREVIOUS, until it is whole

@@ -144,7 +144,7 @@ class Trainer:
         The host's bookkeeping (step count, exploration schedule) happens here; the tensor work
         is :meth:`joint_step`, compiled into fused kernels when ``compile=true``.
         """
-        self.learner.policy.set_step(self.step_count)
+        self.learner.set_step(self.step_count)
         t = self._joint_step()
         self.step_count += 1
         self._window_steps += 1
@@ -424,8 +424,15 @@ class Trainer:
         return self._reference_eval
 
     def evaluate(self, writers=()) -> list[dict[str, float]]:
-        """Greedy evaluation of the current tables, per run, logged under ``eval/``."""
-        results = self.evaluator.evaluate(self.learner.action_values, self.cfg.eval_steps)
+        """Evaluation of the frozen tables, per run, logged under ``eval/``: the greedy policy,
+        and (``eval_sample``) the exploration policy at its current value under
+        ``eval/sample/``, next to the reference policy's numbers."""
+        q, steps = self.learner.action_values, self.cfg.eval_steps
+        results = self.evaluator.evaluate(q, steps)
+        if self.cfg.eval_sample:
+            sampled = self.evaluator.evaluate(q, steps, act=self.learner.policy.sample_with)
+            for result, other in zip(results, sampled, strict=True):
+                result.update({f"sample/{k}": v for k, v in other.items()})
         for r, result in enumerate(results):
             result.update(self._reference_evaluations()[r])
             if "steps_to_finish" in result and "shortest_steps" in result:

@@ -2,8 +2,10 @@
 
 ``tests/data/fingerprints.json`` holds, for each configuration below, a SHA-256 of the final Q
 tables (their bytes) and of the learning and evaluation curves (performance timings left out).
-They were recorded at commit 60385cf, before the structural refactor of issue 10, and must not
-change unless the numbers are meant to: then rerun ``python tests/test_fingerprints.py --record``
+They were recorded at commit 60385cf, before the structural refactor of issue 10; the evaluation
+digests alone were recorded again for issue 13 (every evaluation starts from the same clocks,
+plays out the episodes of its window and also samples the exploration policy), with every table
+and curve digest unchanged. They must not change unless the numbers are meant to: then rerun ``python tests/test_fingerprints.py --record``
 and say why in the commit. ``compile=true`` is held to the eager numbers by ``test_compile.py``.
 """
 
