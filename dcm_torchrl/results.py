@@ -23,6 +23,7 @@ from dcm_torchrl.stats import (
     FINAL_FRACTION,
     bootstrap_mean_band,
     final_value,
+    iqm,
     stratified_bootstrap_ci,
 )
 
@@ -39,6 +40,9 @@ class RunGroup:
     means: list[float] = field(default_factory=list)  # one per seed: mean of the whole curve
     seeds: list[int] = field(default_factory=list)
     diverged: list[str] = field(default_factory=list)  # run dirs left out: diverged runs
+    # one per seed that was evaluated at its end: the frozen table played greedily
+    greedy: list[float] = field(default_factory=list)  # successes per 1000 steps
+    greedy_success: list[float] = field(default_factory=list)  # success rate of its episodes
 
 
 #: The keys a ``summary.json`` must have to be compared.
@@ -127,6 +131,12 @@ def group_runs(
         g.finals.append(final_value(curve, final_fraction))
         g.means.append(sum(curve) / len(curve))
         g.seeds.append(s["seed"])
+        final = s.get("final", {})
+        greedy = final.get(f"eval/{s['success_metric']}")
+        if greedy is not None:
+            g.greedy.append(float(greedy))
+            rate = final.get("eval/success_rate")
+            g.greedy_success.append(float("nan") if rate is None else float(rate))
     return [groups[k] for k in sorted(groups)]
 
 
@@ -155,6 +165,16 @@ def table_rows(groups: list[RunGroup]) -> list[dict]:
                 "run_iqm": run_point,
                 "run_ci_low": run_low,
                 "run_ci_high": run_high,
+                # the saved policy: the frozen table played greedily at the end of each run
+                "greedy_iqm": iqm(torch.tensor(g.greedy, dtype=torch.float64)).item()
+                if g.greedy
+                else float("nan"),
+                "greedy_worst": min(g.greedy) if g.greedy else float("nan"),
+                "greedy_success_rate": (
+                    sum(g.greedy_success) / len(g.greedy_success)
+                    if g.greedy_success
+                    else float("nan")
+                ),
             }
         )
     return rows
@@ -163,17 +183,30 @@ def table_rows(groups: list[RunGroup]) -> list[dict]:
 def format_table(rows: list[dict]) -> str:
     """A markdown table: final performance, and the mean over the whole run (learning speed)."""
     lines = [
-        "| env | robots | algorithm | seeds | final IQM [95% CI] | final mean ± std | whole-run IQM [95% CI] |",
-        "|---|---:|---|---:|---|---|---|",
+        "| env | robots | algorithm | seeds | final IQM [95% CI] | final mean ± std | whole-run IQM [95% CI] "
+        "| greedy at the end: IQM (worst seed) | greedy success rate |",
+        "|---|---:|---|---:|---|---|---|---|---|",
     ]
     for r in rows:
         seeds = f"{r['seeds']} (+{r['diverged']} diverged)" if r.get("diverged") else r["seeds"]
         lines.append(
             f"| {r['env']} | {r['robots']} | {r['label']} | {seeds} | "
             f"{r['iqm']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}] | {r['mean']:.1f} ± {r['std']:.1f} | "
-            f"{r['run_iqm']:.1f} [{r['run_ci_low']:.1f}, {r['run_ci_high']:.1f}] |"
+            f"{r['run_iqm']:.1f} [{r['run_ci_low']:.1f}, {r['run_ci_high']:.1f}] | "
+            f"{_greedy_cell(r)} | {_rate_cell(r.get('greedy_success_rate'))} |"
         )
     return "\n".join(lines)
+
+
+def _greedy_cell(row: dict) -> str:
+    value = row.get("greedy_iqm", float("nan"))
+    if value != value:  # no evaluation at the end (eval_interval=0)
+        return "-"
+    return f"{value:.1f} ({row['greedy_worst']:.1f})"
+
+
+def _rate_cell(value) -> str:
+    return "-" if value is None or value != value else f"{value:.3f}"
 
 
 def plot_curves(groups: list[RunGroup], path: Path, title: str = "") -> Path:

@@ -139,3 +139,28 @@ def test_an_aggregate_has_its_own_directory_and_is_not_counted_as_a_seed(
         in captured.out
     )
     assert "aggregate_seeds_0-1: an aggregate of 2 runs, not one seed" in captured.err
+
+
+def test_the_table_reports_the_saved_policy_greedily_next_to_training(tmp_path, capsys):
+    """Issue 13: compare's table shows, per row, the frozen tables played greedily at the end of
+    each run (IQM and worst seed of eval/<success>_per_1000_steps) and their success rate."""
+    from helpers import config
+
+    from dcm_torchrl.trainer import Trainer
+
+    finals = []
+    for seed in (0, 1):
+        trainer = Trainer(config("robots=2", "num_envs=2", "total_steps=100", "log_interval=50",
+                                 "eval_interval=100", "eval_steps=50", f"seed={seed}"))  # fmt: skip
+        finals.append(trainer.train(tmp_path / f"seed_{seed}")["final"])
+    capsys.readouterr()
+    assert load_script("compare").main([str(tmp_path), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    assert "greedy at the end: IQM (worst seed) | greedy success rate |" in out
+    (row,) = json.loads((tmp_path / "cmp" / "table.json").read_text())
+    greedy = [f["eval/captures_per_1000_steps"] for f in finals]
+    assert row["greedy_worst"] == min(greedy)
+    assert row["greedy_iqm"] == pytest.approx(sum(greedy) / 2)  # IQM of two values: the mean
+    rate = sum(f["eval/success_rate"] for f in finals) / 2
+    assert row["greedy_success_rate"] == pytest.approx(rate)
+    assert f"{row['greedy_iqm']:.1f} ({min(greedy):.1f}) | {rate:.3f} |" in out
