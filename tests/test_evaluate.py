@@ -138,9 +138,10 @@ def test_policy_sample_plays_the_exploration_policy_at_its_value(runs, capsys, t
         capsys, f"run={runs['table'] / 'seed_0'}", "policy=sample", EPISODES, f"out={out_file}"
     )
     policy = result["runs"][0]["policy"]
-    assert policy == {"name": "sample", "exploration": "boltzmann", "temperature": 1.0,
+    # the moving target's DCM preset anneals T from 1 to 0.1 over the run: its final value
+    assert policy == {"name": "sample", "exploration": "boltzmann", "temperature": 0.1,
                       "at_step": 60}  # fmt: skip
-    assert "sample temperature=1" in out
+    assert "sample temperature=0.1" in out
     # Annealed and stopped at step 30: the temperature the run had there.
     result, _ = evaluated(
         capsys, f"run={runs['interrupted']}", "policy=sample", EPISODES, f"out={out_file}"

@@ -67,3 +67,25 @@ def test_wilson_interval():
     assert high == 1.0 and 0.69 < low < 0.73  # 10/10: [0.722, 1]
     low, high = wilson_interval(50, 100)
     assert math.isclose(low, 0.4038, abs_tol=1e-3) and math.isclose(high, 0.5962, abs_tol=1e-3)
+
+
+def test_the_default_dcm_saved_policy_plays_near_the_chaser_on_a_small_grid():
+    """Issue 13's check on the saved policy (not a timing test): the default DCM (step size and
+    temperature annealed over the run) on a 5 x 5 grid with 2 robots, 3000 steps, played greedily
+    at the end, reaches >= 93 % of the hand-coded chaser on every one of 5 seeds (measured
+    95.6-97.0 %; an untrained table: far below)."""
+    from helpers import config
+
+    from dcm_torchrl.trainer import Trainer
+
+    trainer = Trainer(config("robots=2", "env.grid_size=5", "total_steps=3000", "runs=5", "seed=5",
+                             "eval_interval=3000", "eval_envs=32", "log_interval=500"))  # fmt: skip
+    assert trainer.cfg.algo.alpha_final == 0.1  # the moving target's DCM preset
+    trainer.train()
+    for summary in trainer.summaries:
+        final = summary["final"]
+        ratio = (
+            final["eval/captures_per_1000_steps"] / final["eval/reference_captures_per_1000_steps"]
+        )
+        assert ratio >= 0.93, (summary["seed"], ratio)
+        assert final["eval/truncation_rate"] == 0.0

@@ -21,8 +21,12 @@ import pytest
 
 DATA = Path(__file__).resolve().parent / "data" / "fingerprints.json"
 COMMON = ["progress=false", "log_interval=50", "eval_interval=100", "eval_steps=50"]
+# DCM on the moving target: the paper's settings (preset=paper), as recorded before issue 13 made
+# a step-size and temperature decay its default ("dcm_default", recorded then).
+PAPER = "preset=paper"
 CASES = {
-    "dcm": ["robots=3", "num_envs=8", "total_steps=200"],
+    "dcm": ["robots=3", "num_envs=8", "total_steps=200", PAPER],
+    "dcm_default": ["robots=3", "num_envs=8", "total_steps=200"],
     "iql": ["robots=3", "num_envs=8", "total_steps=200", "algo=iql"],
     "vdn": ["robots=3", "num_envs=8", "total_steps=200", "algo=vdn"],
     "hysteretic": ["robots=3", "num_envs=8", "total_steps=200", "algo=hysteretic"],
@@ -32,6 +36,7 @@ CASES = {
         "total_steps=200",
         "algo.waiting=excluded",
         "algo.correlation=self",
+        PAPER,
     ],
     "dcm_neighbors_learn": [
         "robots=3",
@@ -39,11 +44,12 @@ CASES = {
         "total_steps=200",
         "algo.correlation=neighbors",
         "algo.waiting=learn",
+        PAPER,
     ],
     "box_dcm_preset": ["env=box_pushing", "num_envs=8", "total_steps=200"],
     "box_vdn": ["env=box_pushing", "num_envs=8", "total_steps=200", "algo=vdn"],
     "box_reference": ["env=box_pushing", "num_envs=8", "total_steps=200", "algo=reference"],
-    "runs_beta": ["robots=2", "num_envs=1", "runs=3", "total_steps=200", "algo.beta=0.2"],
+    "runs_beta": ["robots=2", "num_envs=1", "runs=3", "total_steps=200", "algo.beta=0.2", PAPER],
     "runs_epsilon": [
         "robots=2",
         "num_envs=4",
@@ -52,6 +58,7 @@ CASES = {
         "algo.exploration=epsilon_greedy",
         "algo.epsilon_final=0.01",
         "algo.anneal_steps=150",
+        "algo.alpha_final=null",  # the paper's constant alpha (no preset: it would reset epsilon)
     ],
 }
 

@@ -8,3 +8,6 @@ algo:
   temperature: 1.0
   temperature_final: null
   anneal_steps: 0
+  alpha_final: null  # a constant step size
+  alpha_anneal_steps: 0
+  alpha_anneal_start: 0
