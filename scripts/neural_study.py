@@ -67,15 +67,20 @@ def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: i
         evaluation = (f"eval_interval={max(length // 5, 1)}", "eval_steps=1000")
         return Job(experiment, (*overrides, f"total_steps={length}", *common, *evaluation))
 
+    # The moving target with the paper's alpha, gamma and T (preset=paper: the DCM default now
+    # anneals them, issue 13), as the study's report says.
+    paper = "preset=paper"
     jobs = [
-        job("moving", steps, f"algo={a}", f"q={q}", f"robots={n}", f"env.observation={o}")
+        job("moving", steps, f"algo={a}", f"q={q}", f"robots={n}", f"env.observation={o}", paper)
         for o in ("relative", "absolute")
         for n in robots
         for a in ALGOS
         for q in Q_FUNCTIONS
     ]
     jobs += [
-        job("table_long", long_steps, f"algo={a}", f"robots={n}") for n in robots for a in ALGOS
+        job("table_long", long_steps, f"algo={a}", f"robots={n}", paper)
+        for n in robots
+        for a in ALGOS
     ]
     jobs += [
         job(
@@ -85,6 +90,7 @@ def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: i
             "q=mlp",
             f"robots={n}",
             "env.observation=absolute",
+            paper,
         )
         for n in robots
     ]

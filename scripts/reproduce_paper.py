@@ -78,6 +78,8 @@ def make_plan(quick: bool, seeds: int | None, extra: list[str], steps: int | Non
     common = ["progress=false", "log_interval=100" if quick else "log_interval=1000"]
     for seed in range(plan.seeds):
         for algo in ALGOS + ("reference",):
+            # The paper's settings, not the moving target's DCM default (which anneals; issue 13).
+            literal = ["preset=paper"] if algo != "reference" else []
             for n in plan.robots:
                 # Fig. 7: one environment per run, the paper's alpha = gamma = 0.9, T = 1.
                 plan.jobs.append(
@@ -89,6 +91,7 @@ def make_plan(quick: bool, seeds: int | None, extra: list[str], steps: int | Non
                             f"robots={n}",
                             "num_envs=1",
                             f"total_steps={plan.moving_steps}",
+                            *literal,
                             "eval_interval=0",
                             f"seed={seed}",
                             *common,

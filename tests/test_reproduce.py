@@ -34,7 +34,9 @@ def test_the_quick_and_the_full_plan():
         assert o["algo"] in (*rp.ALGOS, "reference") and o["seed"] in ("0", "1")
         if job.experiment == "fig7":
             assert o["env"] == "moving_target" and o["num_envs"] == "1"
-            assert o["robots"] in ("2", "4", "8") and "preset" not in o
+            assert o["robots"] in ("2", "4", "8")
+            # the paper's settings, not the moving target's annealing DCM default
+            assert o.get("preset") == ("paper" if o["algo"] != "reference" else None)
         else:
             assert o["env"] == "box_pushing" and o["robots"] == "2" and "num_envs" not in o
             paper = job.experiment == "box_paper" and o["algo"] != "reference"
