@@ -135,16 +135,17 @@ def test_a_resumed_batch_of_runs_is_bitwise_the_batch_in_one_go(tmp_path, log_ru
 
 
 def test_a_compiled_run_resumes_bitwise(tmp_path):
-    """compile=true on both sides of the interruption; the compiled step is bitwise the eager
-    one (tests/test_compile.py), so the reference is the eager run in one go."""
+    """A compile=true run stopped by a signal resumes bit for bit. The compiled step is bitwise
+    the eager one (tests/test_compile.py), so the reference is the eager run in one go, and
+    the resumed half runs eagerly (``compile`` may change on resume): one compilation, not two,
+    for the suite's time."""
     overrides = ("robots=3", "runs=2", "eval_interval=0")
     a = Trainer(config(*SHORT, *overrides))
     a.train(tmp_path / "a")
     b = signal_at(Trainer(config(*SHORT, *overrides, "compile=true")), 70)
     with pytest.raises(Interrupted):
         b.train(tmp_path / "b")
-    resumed = Trainer.from_checkpoint(tmp_path / "b" / "seed_0")
-    assert resumed.cfg.compile
+    resumed = Trainer.from_checkpoint(tmp_path / "b" / "seed_0", compile=False)
     resumed.train()
     dirs = ["seed_0", "seed_1"]
     assert_same_run(

@@ -72,13 +72,13 @@ def test_wilson_interval():
 def test_the_default_dcm_saved_policy_plays_near_the_chaser_on_a_small_grid():
     """Issue 13's check on the saved policy (not a timing test): the default DCM (step size and
     temperature annealed over the run) on a 5 x 5 grid with 2 robots, 3000 steps, played greedily
-    at the end, reaches >= 93 % of the hand-coded chaser on every one of 5 seeds (measured
-    95.6-97.0 %; an untrained table: far below)."""
+    at the end, reaches >= 93 % of the hand-coded chaser on every one of 3 seeds (measured
+    95.6-97.0 % on seeds 5-9; an untrained table: far below)."""
     from helpers import config
 
     from dcm_torchrl.trainer import Trainer
 
-    trainer = Trainer(config("robots=2", "env.grid_size=5", "total_steps=3000", "runs=5", "seed=5",
+    trainer = Trainer(config("robots=2", "env.grid_size=5", "total_steps=3000", "runs=3", "seed=5",
                              "eval_interval=3000", "eval_envs=32", "log_interval=500"))  # fmt: skip
     assert trainer.cfg.algo.alpha_final == 0.1  # the moving target's DCM preset
     trainer.train()

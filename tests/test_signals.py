@@ -130,37 +130,43 @@ def test_train_py_resume_continues_a_stopped_run_bit_for_bit(tmp_path, signum):
     assert scalars(run_dir) == scalars(tmp_path / "alone")
 
 
-def test_resume_refuses_a_change_and_a_missing_run_in_one_line(tmp_path):
+def test_resume_refuses_a_change_and_a_missing_run_in_one_line(tmp_path, train_py, capsys):
+    """A real process for the first refusal (one line, no traceback), this process for the
+    others (Hydra's main as in a shell, without the seconds of imports)."""
     run_dir = tmp_path / "run"
     Trainer(config(*RUN, "total_steps=100")).train(run_dir)
     before = _files(run_dir)
+    process = _train_py(f"resume={run_dir}", "robots=4")
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 2 and "Traceback" not in err, err
+    assert "error: resume continues a run as it was configured; robots would change it" in err
     for args, message in [
-        ((f"resume={run_dir}", "robots=4"), "error: resume continues a run as it was configured; "
-         "robots would change it"),
         ((f"resume={tmp_path / 'none'}",), f"error: resume={tmp_path / 'none'}: no such run"),
         ((f"resume={run_dir / 'qtable.pt'}",), "qtable.pt is not a dcm_torchrl checkpoint"),
-    ]:  # fmt: skip
-        process = _train_py(*args)
-        _, err = process.communicate(timeout=120)
-        assert process.returncode == 2 and "Traceback" not in err, err
-        assert message in err
+    ]:
+        with pytest.raises(SystemExit) as refused:
+            train_py(*args)
+        assert refused.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "none").exists()
     assert _files(run_dir) == before
 
 
-def test_a_refused_command_leaves_the_run_and_its_hydra_record_as_they_were(tmp_path):
+def test_a_refused_command_leaves_the_run_and_its_hydra_record_as_they_were(
+    tmp_path, train_py, capsys
+):
     """exists=error refuses a directory that holds a run: one line, exit status 2, and nothing
     of the run changes, its .hydra/ record included (train.py writes .hydra/ itself, once the
     directory is the new run's)."""
     run_dir = tmp_path / "run"
-    first = _train_py("robots=2", "total_steps=50", "progress=false", f"hydra.run.dir={run_dir}")
-    assert first.wait(timeout=120) == 0
+    train_py("robots=2", "total_steps=50", "progress=false", f"hydra.run.dir={run_dir}")
     record = (run_dir / ".hydra" / "overrides.yaml").read_text()
     assert "total_steps=50" in record and "robots=2" in record
     before = _files(run_dir)
-    refused = _train_py("robots=2", "total_steps=60", "progress=false", "exists=error",
-                        f"hydra.run.dir={run_dir}")  # fmt: skip
-    _, err = refused.communicate(timeout=120)
-    assert refused.returncode == 2 and "Traceback" not in err
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as refused:
+        train_py("robots=2", "total_steps=60", "progress=false", "exists=error",
+                 f"hydra.run.dir={run_dir}")  # fmt: skip
+    assert refused.value.code == 2
+    err = capsys.readouterr().err
     assert err.strip().splitlines()[-1].startswith(f"error: run directory {run_dir} already holds")
     assert _files(run_dir) == before
