@@ -77,3 +77,11 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
 
 def save_torch(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write(path, lambda f: torch.save(obj, f))
+
+
+def shown_path(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` when it is inside it (as a report names its files)."""
+    try:
+        return Path(path).resolve().relative_to(root).as_posix()
+    except ValueError:
+        return str(path)

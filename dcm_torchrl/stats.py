@@ -100,3 +100,17 @@ def mean_std_by_key(windows: list[dict[str, float]]) -> dict[str, tuple[float, f
     """:func:`mean_std` over runs of every key the runs share."""
     keys = [k for k in windows[0] if all(k in w for w in windows)]
     return {k: mean_std([w[k] for w in windows]) for k in keys}
+
+
+def iqm_ci(values) -> tuple[float, float, float]:
+    """IQM over seeds and its 95 % stratified-bootstrap interval, as floats; ``None`` (how
+    ``summary.json`` writes NaN) counts as NaN."""
+    values = [float("nan") if v is None else float(v) for v in values]
+    point, low, high = stratified_bootstrap_ci(torch.tensor(values, dtype=torch.float64))
+    return float(point), float(low), float(high)
+
+
+def format_ci(ci: tuple[float, float, float], digits: int = 1, scale: float = 1.0) -> str:
+    """``value [low, high]``, each times ``scale``, with ``digits`` decimals."""
+    value, low, high = (scale * x for x in ci)
+    return f"{value:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"

@@ -109,7 +109,7 @@ class TabularQUpdate:
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
         if self._scale is not None:  # alpha_t / alpha
-            delta = delta * self._scale.tensor.to(delta.dtype)
+            delta = delta * self._scale.tensor  # a 0-dim float64: the product stays in delta.dtype
         weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
         samples = (index.reshape(-1), q_taken.reshape(-1), delta.reshape(-1), weight)  # [B*n]
         if t.observation.shape[0] == self.table.n_runs:  # one env per run: no entry repeats
