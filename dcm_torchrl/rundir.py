@@ -128,8 +128,13 @@ def run_dirs(run_dir: Path, cfg: TrainConfig) -> list[Path]:
     return [run_dir / f"seed_{s}" for s in cfg.run_seeds]
 
 
+def config_yaml(config: dict) -> str:
+    """The resolved config as ``config.yaml`` (and TensorBoard's TEXT tab) hold it."""
+    return OmegaConf.to_yaml(OmegaConf.create(config))
+
+
 def write_config(run_dir: Path, config: dict) -> None:
-    write_text(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(config)))
+    write_text(run_dir / "config.yaml", config_yaml(config))
 
 
 def write_results(run_dir: Path, table_state: dict, summary: dict) -> list[str]:

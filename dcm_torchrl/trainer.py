@@ -42,12 +42,13 @@ from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
 from dcm_torchrl.evaluation import EpisodeImages, GreedyEvaluator
 from dcm_torchrl.io import write_text
-from dcm_torchrl.logging import ScalarWriter
+from dcm_torchrl.logging import ScalarWriter, final_metrics, run_hparams
 from dcm_torchrl.memory import check_fits
 from dcm_torchrl.metrics import TrainingMetrics, success_metric
 from dcm_torchrl.report import end_of_run
 from dcm_torchrl.rundir import (
     aggregate_summary,
+    config_yaml,
     finish_run_dir,
     locked_run_dir,
     prepare_run_dir,
@@ -227,12 +228,17 @@ class Trainer:
         resumed = self._resumed is not None
         writers = []
         for r, d in enumerate(dirs):
+            config = self._config_dict(r if separate else None)
             if not resumed:
                 prepare_run_dir(d, self.cfg.exists)
-                write_config(d, self._config_dict(r if separate else None))
+                write_config(d, config)
                 if r > 0:
                     checkpoint.point_to_batch(d, dirs[0])
-            writers.append(ScalarWriter(d, purge_step=self.step_count + 1 if resumed else None))
+            writer = ScalarWriter(d, purge_step=self.step_count + 1 if resumed else None)
+            if not resumed:  # a resumed run's first event file holds these already
+                writer.add_config(config_yaml(config))
+                writer.start_session(run_hparams(config))
+            writers.append(writer)
         for name, text in (record or {}).items():
             write_text(Path(run_dir) / name, text)
         return writers
@@ -322,7 +328,7 @@ class Trainer:
             resumable = self._save_checkpoint(dirs[0], start, failed)
         for r, d in enumerate(dirs):
             if r < len(writers):
-                writers[r].close()
+                self._end_session(writers[r], self.summaries[r])
             state = self.learner.run_state(r if separate else None)
             failed_here = write_results(d, state, self.summaries[r])
             failed += failed_here
@@ -334,6 +340,16 @@ class Trainer:
             stopped_by.resumable = resumable and self.step_count < cfg.total_steps
             stopped_by.failed_writes = tuple(failed)
         return stopped_by
+
+    def _end_session(self, writer: ScalarWriter, summary: dict) -> None:
+        """The run's final numbers (``final/...``) and its session's end, for the HPARAMS tab,
+        then the file closed. An interrupted run writes neither: its numbers are not final,
+        and the resumed run, which drops what was logged after the checkpoint, writes them."""
+        if not summary["interrupted"]:
+            for tag, value in final_metrics(summary).items():
+                writer.add_scalar(tag, value, self.step_count)
+            writer.end_session(self.step_count, summary["completed"] and not summary["diverged_at"])
+        writer.close()
 
     # ------------------------------------------------------------------ checkpoints
     def _checkpoint_due(self) -> bool:

@@ -1,11 +1,11 @@
-import logging
-import os
 import sys
 from pathlib import Path
 
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from helpers import train_py_in_process  # noqa: E402
 
 
 @pytest.fixture
@@ -17,26 +17,4 @@ def train_py(monkeypatch):
     as itself (``HYDRA_FULL_ERROR=1``) rather than printed. Hydra's global state and the logging
     handlers it installs are put back afterwards.
     """
-    from hydra.core.global_hydra import GlobalHydra
-
-    from dcm_torchrl.train import main
-
-    root = logging.getLogger()
-
-    def run(*args: str, cwd: str | os.PathLike | None = None) -> None:
-        monkeypatch.setenv("HYDRA_FULL_ERROR", "1")
-        monkeypatch.setattr(sys, "argv", ["train.py", *map(str, args)])
-        if cwd is not None:
-            monkeypatch.chdir(cwd)
-        handlers, level = root.handlers[:], root.level
-        try:
-            main()
-        finally:
-            GlobalHydra.instance().clear()
-            for handler in root.handlers:
-                if handler not in handlers:
-                    handler.close()
-            root.handlers[:] = handlers
-            root.setLevel(level)
-
-    return run
+    return train_py_in_process(monkeypatch)

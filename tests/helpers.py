@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import logging
+import os
 import sys
 from pathlib import Path
 
@@ -71,3 +73,31 @@ def registered(group: str) -> list[str]:
     return sorted(
         n[: -len(suffix)] for n in ConfigStore.instance().list(group) if n.endswith(suffix)
     )
+
+
+def train_py_in_process(monkeypatch):
+    """The ``train_py`` fixture's runner (for module-scoped fixtures too, with
+    ``pytest.MonkeyPatch.context()``)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from dcm_torchrl.train import main
+
+    root = logging.getLogger()
+
+    def run(*args: str, cwd: str | os.PathLike | None = None) -> None:
+        monkeypatch.setenv("HYDRA_FULL_ERROR", "1")
+        monkeypatch.setattr(sys, "argv", ["train.py", *map(str, args)])
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        handlers, level = root.handlers[:], root.level
+        try:
+            main()
+        finally:
+            GlobalHydra.instance().clear()
+            for handler in root.handlers:
+                if handler not in handlers:
+                    handler.close()
+            root.handlers[:] = handlers
+            root.setLevel(level)
+
+    return run

@@ -35,6 +35,8 @@ def test_a_signal_stops_the_run_with_its_files_written_and_one_line(tmp_path, si
     """A real ``python train.py`` and a real signal (twice: the second arrives while the first
     is being handled and changes nothing): exit status 128 + signum, one line on stderr, no
     traceback, and a complete ``summary.json`` marked interrupted."""
+    from test_tensorboard import session_events
+
     run_dir = tmp_path / "run"
     process = subprocess.Popen(
         [sys.executable, str(ROOT / "train.py"), "total_steps=3000000", "log_interval=100",
@@ -60,6 +62,7 @@ def test_a_signal_stops_the_run_with_its_files_written_and_one_line(tmp_path, si
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["interrupted"] and 0 < summary["steps"] < 3_000_000
     assert (run_dir / "qtable.pt").stat().st_size > 0
+    assert session_events(run_dir) == ["start"]  # HPARAMS: open, to be ended by the resume
 
 
 def test_a_second_writer_of_a_run_directory_is_refused(tmp_path):
@@ -109,6 +112,7 @@ def test_train_py_resume_continues_a_stopped_run_bit_for_bit(tmp_path, signum):
     resumes from its last periodic checkpoint (TensorBoard drops what was logged after it).
     Either way the tables, curves and scalars equal those of the run trained in one go."""
     from test_checkpoints import curves, scalars
+    from test_tensorboard import session_events
 
     run_dir = tmp_path / "run"
     process = _train_py(*RUN, f"hydra.run.dir={run_dir}")
@@ -128,6 +132,7 @@ def test_train_py_resume_continues_a_stopped_run_bit_for_bit(tmp_path, signum):
     assert curves(summary["history"]) == curves(alone.history)
     assert curves(summary["eval_history"]) == curves(alone.eval_history)
     assert scalars(run_dir) == scalars(tmp_path / "alone")
+    assert session_events(run_dir) == ["start", "end:STATUS_SUCCESS"]  # one HPARAMS row
 
 
 def test_resume_refuses_a_change_and_a_missing_run_in_one_line(tmp_path, train_py, capsys):
