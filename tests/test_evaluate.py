@@ -93,6 +93,35 @@ def test_a_tabular_run_is_evaluated_against_the_reference(runs, capsys, tmp_path
     assert other["runs"][0]["reference"] != reference
 
 
+def _keys(node, prefix="", elided=None):
+    """Every key path of a JSON value (``.runs[].learned.success_rate``), and in ``elided``
+    those of a ``{"...": ...}``, which stands for keys the doc does not spell out."""
+    if isinstance(node, dict) and "..." in node:
+        elided.add(prefix)
+        return {prefix}
+    keys = {prefix}
+    if isinstance(node, dict):
+        for key, value in node.items():
+            keys |= _keys(value, f"{prefix}.{key}", elided)
+    elif isinstance(node, list) and node:
+        keys |= _keys(node[0], f"{prefix}[]", elided)
+    return keys
+
+
+def test_the_json_in_the_docs_is_what_evaluate_writes(runs, capsys):
+    """docs/evaluation.md shows ``evaluation.json``: the same keys as the file written here."""
+    from test_docs import blocks
+
+    (block,) = [b for b in blocks("json") if b.page.name == "evaluation.md"]
+    elided: set[str] = set()
+    shown = _keys(json.loads(block.code), elided=elided)
+    written = _keys(evaluated(capsys, f"run={runs['table'] / 'seed_0'}", EPISODES)[0], elided=set())
+    extra = shown - written
+    assert not extra, f"the doc shows keys evaluate.py does not write: {sorted(extra)}"
+    missing = {k for k in written - shown if not any(k.startswith(f"{e}.") for e in elided)}
+    assert not missing, f"evaluate.py writes keys the doc does not show: {sorted(missing)}"
+
+
 def test_episodes_beyond_one_batch_come_from_fresh_seeds(runs, capsys, monkeypatch, tmp_path):
     monkeypatch.setattr(evaluate, "MAX_ENVS_PER_RUN", 16)
     run_dir = runs["table"] / "seed_0"
