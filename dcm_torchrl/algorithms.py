@@ -81,7 +81,7 @@ def make_policy(
     return EpsilonGreedyPolicy(cfg.epsilon, schedule=schedule, seeds=seeds, device=device)
 
 
-def _learner(
+def make_learner(
     cfg: TabularQConfig,
     env: MultiRobotGridEnv,
     seed,
@@ -92,7 +92,8 @@ def _learner(
     q=None,
 ) -> Learner:
     """The shared mechanism: a Q function (``q``: tables, or a network), a TD formula
-    (``loss_class``), how it learns (the exact step, or Adam on the loss), a policy."""
+    (``loss_class`` built with ``loss_args``), how it learns (the exact step, or Adam on the
+    loss), a policy. An algorithm of your own calls it with its loss (docs/extending.md)."""
     policy = make_policy(cfg, seed, env.device)
     options = {"gamma": cfg.gamma, "waiting": cfg.waiting, "waiting_reward": cfg.waiting_reward}
     q = TableQConfig() if q is None else q
@@ -207,18 +208,18 @@ def build_dcm(cfg: DCMConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) 
     f = make_correlation(
         cfg.correlation, env.n_robots, self_weight=cfg.self_weight, radius=cfg.radius, dtype=dtype
     )
-    return _learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype, q=q)
+    return make_learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype, q=q)
 
 
 def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:
     """Independent Q-learning is DCM with ``f = I`` (and hysteretic learners IQL with ``beta``)."""
     f = make_correlation("identity", env.n_robots, dtype=dtype)
-    return _learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype, q=q)
+    return make_learner(cfg, env, seed, DCMLoss, f.to(env.device), dtype=dtype, q=q)
 
 
 def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:
     alpha = vdn_entry_rate(cfg.alpha, env.n_robots, cfg.step)
-    return _learner(cfg, env, seed, VDNLoss, alpha=alpha, dtype=dtype, q=q)
+    return make_learner(cfg, env, seed, VDNLoss, alpha=alpha, dtype=dtype, q=q)
 
 
 def reference_table(env: MultiRobotGridEnv) -> QTable:

@@ -69,6 +69,12 @@ def resume_or(resume: str | None, run_dir: str) -> str:
     return str(path)
 
 
+#: What conf/env/ and conf/algo/ have YAML files for; a name registered later is stored as
+#: a config of its own (``env=<name>``, ``algo=<name>``) as well as a schema.
+SHIPPED_ENVS = frozenset(ENV_CONFIGS)
+SHIPPED_ALGORITHMS = frozenset(ALGORITHMS)
+
+
 def register_configs() -> None:
     """Stores every schema in Hydra's ConfigStore (idempotent: storing a name again replaces it).
 
@@ -85,8 +91,12 @@ def register_configs() -> None:
     cs.store(name="analyze_schema", node=AnalyzeConfig)
     for name, node in ENV_CONFIGS.items():
         cs.store(group="env", name=f"{name}_schema", node=node)
+        if name not in SHIPPED_ENVS:  # a registered env: env=<name> without a YAML file
+            cs.store(group="env", name=name, node=node)
     for name, algorithm in ALGORITHMS.items():
         cs.store(group="algo", name=f"{name}_schema", node=algorithm.config)
+        if name not in SHIPPED_ALGORITHMS:
+            cs.store(group="algo", name=name, node=algorithm.config)
     for name, q in Q_FUNCTIONS.items():
         cs.store(group="q", name=f"{name}_schema", node=q.config)
 
@@ -98,6 +108,45 @@ def register_q_function(name: str, config: type, build) -> None:
     if not issubclass(config, NeuralQConfig):
         raise TypeError(f"q={name}: {config.__name__} must extend NeuralQConfig")
     Q_FUNCTIONS[name] = QFunction(config, build)
+    register_configs()
+
+
+def register_algorithm(name: str, config: type, build, theory=None) -> None:
+    """Makes ``algo=<name>`` an algorithm: ``config`` a dataclass extending ``TabularQConfig``
+    with ``name = "<name>"`` (its values are the defaults; no YAML file is needed),
+    ``build(cfg, env, seed, dtype=None, q=None) -> Learner`` (usually
+    :func:`~dcm_torchrl.algorithms.make_learner` with a TD loss of your own), and optionally
+    the :class:`~dcm_torchrl.algorithms.Theory` the theory tool linearises it by
+    (docs/extending.md)."""
+    from dcm_torchrl.algorithms import ALGO_CONFIGS, Algorithm
+    from dcm_torchrl.config import TabularQConfig
+
+    if not issubclass(config, TabularQConfig):
+        raise TypeError(f"algo={name}: {config.__name__} must extend TabularQConfig")
+    if config.name != name:
+        raise ValueError(f"algo={name}: {config.__name__}.name is {config.name!r}, not {name!r}")
+    ALGORITHMS[name] = Algorithm(config, build, theory)
+    ALGO_CONFIGS[name] = config
+    register_configs()
+
+
+def register_env(env_class: type) -> None:
+    """Makes ``env=<name>`` a task: ``env_class`` extends
+    :class:`~dcm_torchrl.envs.MultiRobotGridEnv`, and its ``Config`` dataclass (extending
+    ``GridTaskConfig``) names it (``name = "<name>"``; its values are the defaults, no YAML
+    file is needed). The env then trains, evaluates and renders like the shipped ones; it
+    has no task family (``task=none``: no presets) unless a YAML says otherwise
+    (docs/extending.md)."""
+    from dcm_torchrl.envs import ENVS, MultiRobotGridEnv
+    from dcm_torchrl.envs.base import GridTaskConfig
+
+    if not (isinstance(env_class, type) and issubclass(env_class, MultiRobotGridEnv)):
+        raise TypeError(f"{env_class!r} must be a class extending MultiRobotGridEnv")
+    config = getattr(env_class, "Config", None)
+    if not (isinstance(config, type) and issubclass(config, GridTaskConfig)):
+        raise TypeError(f"{env_class.__name__}.Config must be a dataclass extending GridTaskConfig")
+    ENVS[config.name] = env_class
+    ENV_CONFIGS[config.name] = config
     register_configs()
 
 

@@ -255,22 +255,28 @@ def _network_parts(cfg: TrainConfig, env_class, S: int, A: int, float_bytes: int
     return parts
 
 
+#: The task options that set ``S``, in the order they are named (any task: those it has).
+STATE_KEYS = ("grid_size", "observation", "layout")
+
+
 def _states_source(env_cfg) -> str:
     """The keys that set ``S``, with their values."""
-    if hasattr(env_cfg, "grid_size"):
-        return f"env.grid_size={env_cfg.grid_size}, env.observation={env_cfg.observation}"
-    if hasattr(env_cfg, "layout"):
+    keys = [k for k in STATE_KEYS if hasattr(env_cfg, k)]
+    if "layout" in keys:
         return "env.layout"
+    if keys:
+        return ", ".join(f"env.{k}={getattr(env_cfg, k)}" for k in keys)
     return f"env={env_cfg.name}"
 
 
 def _states_keys(env_cfg) -> str:
     """What to lower for fewer states."""
-    if hasattr(env_cfg, "grid_size"):
-        relative = env_cfg.observation == "relative"
-        return "env.grid_size" if relative else "env.grid_size (or env.observation=relative)"
     if hasattr(env_cfg, "layout"):
         return "the map (env.layout)"
+    if hasattr(env_cfg, "grid_size"):
+        if getattr(env_cfg, "observation", "relative") != "relative":
+            return "env.grid_size (or env.observation=relative)"
+        return "env.grid_size"
     return "the states"
 
 

@@ -7,6 +7,7 @@ from dcm_torchrl.objectives.correlation import (
     StaticCorrelation,
     make_correlation,
     mix,
+    register_correlation,
 )
 from dcm_torchrl.objectives.dcm import DCMLoss, MultiQLoss
 from dcm_torchrl.objectives.tabular import TabularQUpdate
@@ -25,5 +26,6 @@ __all__ = [
     "WAITING_MODES",
     "make_correlation",
     "mix",
+    "register_correlation",
     "vdn_entry_rate",
 ]

@@ -166,8 +166,21 @@ MATRICES = {
     "identity": lambda n, self_weight, dtype=None: identity(n, dtype),
     "self": lambda n, self_weight, dtype=None: self_weighted(n, self_weight, dtype),
 }
-#: Every correlation a config can name: the fixed matrices and the dynamic ``neighbors``.
-CORRELATIONS = (*MATRICES, "neighbors")
+#: Every correlation a config can name: the fixed matrices and the dynamic ``neighbors``
+#: (a list: :func:`register_correlation` adds to it).
+CORRELATIONS = [*MATRICES, "neighbors"]
+
+
+def register_correlation(name: str, build) -> None:
+    """Makes ``algo.correlation=<name>`` a fixed matrix: ``build(n, self_weight, dtype=None)``
+    returns a row-stochastic ``f [n, n]`` (checked when a learner is built). Training, the
+    fast ``a I + b 11^T`` path (found by itself) and the theory tool all read it from here
+    (docs/extending.md)."""
+    if name in CORRELATIONS and name not in MATRICES:
+        raise ValueError(f"correlation {name!r} is built in and dynamic; choose another name")
+    MATRICES[name] = build
+    if name not in CORRELATIONS:
+        CORRELATIONS.append(name)
 
 
 def make_correlation(
