@@ -79,6 +79,15 @@ def save_torch(path: str | os.PathLike, obj: Any) -> Path:
     return atomic_write(path, lambda f: torch.save(obj, f))
 
 
+def report_dir(out: Path | None, runs: Path, quick: bool, tracked: Path) -> Path:
+    """Where a study script writes its report and figures: ``out`` when given, else the
+    ``tracked`` directory (the repository's ``docs/``); a ``--quick`` smoke test never writes
+    over the tracked report, it writes to ``<runs>/quick_report``."""
+    if out is not None:
+        return out
+    return runs / "quick_report" if quick else tracked
+
+
 def shown_path(path: Path, root: Path) -> str:
     """``path`` relative to ``root`` when it is inside it (as a report names its files)."""
     try:

@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # runs from a checkout that was not installed, too
 
 from dcm_torchrl.figures import colormap, new_figure, save_figure  # noqa: E402
-from dcm_torchrl.io import shown_path, write_text  # noqa: E402
+from dcm_torchrl.io import report_dir, shown_path, write_text  # noqa: E402
 from dcm_torchrl.stats import format_ci, iqm_ci  # noqa: E402
 
 TUNING_SEED, HELDOUT_SEED = 0, 5  # settings were chosen on seeds 0-4; 5-14 are held out
@@ -493,8 +493,7 @@ def main(argv=None) -> int:
 
     quick = args.quick
     seeds = args.seeds or (2 if quick else 10)
-    # A quick run never writes over the tracked report.
-    out = args.out or (args.runs / "quick_report" if quick else ROOT / "docs")
+    out = report_dir(args.out, args.runs, quick, tracked=ROOT / "docs")
     runs_dir = args.runs / ("quick" if quick else "full")
     jobs = make_jobs(quick, seeds, args.screen)
     if args.only:

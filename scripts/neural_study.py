@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # runs from a checkout that was not installed, too
 
 from dcm_torchrl.figures import new_figure, save_figure  # noqa: E402
-from dcm_torchrl.io import shown_path, write_text  # noqa: E402
+from dcm_torchrl.io import report_dir, shown_path, write_text  # noqa: E402
 from dcm_torchrl.results import find_summaries  # noqa: E402
 from dcm_torchrl.stats import format_ci, iqm_ci  # noqa: E402
 
@@ -282,8 +282,7 @@ def main(argv=None) -> int:
     steps = args.steps or (100 if quick else 5000)
     box_steps = args.box_steps or (100 if quick else 10_000)
     long_steps = 200 if quick else 20_000
-    # A quick run never writes over the tracked report.
-    out = args.out or (args.runs / "quick_report" if quick else ROOT / "docs")
+    out = report_dir(args.out, args.runs, quick, tracked=ROOT / "docs")
     runs_dir = args.runs / ("quick" if quick else "full")
     jobs = make_jobs(quick, seeds, steps, box_steps, long_steps)
     if quick:  # one configuration per experiment and Q function is enough to test the pipeline

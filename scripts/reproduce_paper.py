@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from dcm_torchrl.figures import new_figure, save_figure  # noqa: E402
-from dcm_torchrl.io import write_text  # noqa: E402
+from dcm_torchrl.io import report_dir, write_text  # noqa: E402
 from dcm_torchrl.results import RunGroup, find_summaries, group_runs  # noqa: E402
 from dcm_torchrl.stats import bootstrap_mean_band, curve_tail  # noqa: E402
 
@@ -455,12 +455,6 @@ def _machine() -> str:
     return f"{os.cpu_count()} CPU cores, torch {torch.__version__}"
 
 
-def report_dir(out: Path | None, runs: Path, quick: bool) -> Path:
-    """Where the report goes: ``--out``, else ``docs/``; a quick run never overwrites the
-    tracked report with smoke-test numbers."""
-    return out or (runs / "quick_report" if quick else ROOT / "docs")
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -505,7 +499,7 @@ def main(argv=None) -> int:
 
     plan = make_plan(args.quick, args.seeds, args.overrides, args.steps, args.first_seed)
     runs_dir = args.runs / ("quick" if args.quick else "full")
-    out = report_dir(args.out, args.runs, args.quick)
+    out = report_dir(args.out, args.runs, args.quick, tracked=ROOT / "docs")
     print(
         f"{len(plan.jobs)} jobs of {plan.seeds} runs, {args.jobs} at a time, into {runs_dir}",
         flush=True,

@@ -81,9 +81,12 @@ def _curves(runs: list[dict], key: str, dtype=torch.float32) -> torch.Tensor:
 
 
 def test_a_quick_reproduction_never_writes_the_tracked_report(tmp_path):
-    assert rp.report_dir(None, tmp_path, quick=True) == tmp_path / "quick_report"
-    assert rp.report_dir(None, tmp_path, quick=False) == rp.ROOT / "docs"
-    assert rp.report_dir(tmp_path / "x", tmp_path, quick=True) == tmp_path / "x"
+    from dcm_torchrl.io import report_dir
+
+    docs = rp.ROOT / "docs"
+    assert report_dir(None, tmp_path, quick=True, tracked=docs) == tmp_path / "quick_report"
+    assert report_dir(None, tmp_path, quick=False, tracked=docs) == docs
+    assert report_dir(tmp_path / "x", tmp_path, quick=True, tracked=docs) == tmp_path / "x"
 
 
 def test_reproduction_end_to_end(tmp_path, capsys):
