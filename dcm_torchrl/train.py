@@ -130,14 +130,27 @@ def hydra_record(cfg: DictConfig, hydra_cfg) -> dict[str, str]:
     }
 
 
+def _in_multirun() -> bool:
+    """Whether this job is one of a ``-m`` sweep (Hydra's run mode)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
 @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)
 def main(cfg: DictConfig) -> float:
     from dcm_torchrl.errors import Refused
-    from dcm_torchrl.signals import RunStopped
+    from dcm_torchrl.signals import Diverged, RunStopped
 
     try:
         summary = run(cfg)
-    except RunStopped as stop:  # a signal, or on_divergence=stop: the run's files are written
+    except Diverged as stop:  # on_divergence=stop: the run's files are written
+        print(stop.report(), file=sys.stderr)
+        if _in_multirun():  # one diverged job is a result of the sweep, not the sweep's end
+            return float("nan")
+        sys.exit(stop.exit_code)
+    except RunStopped as stop:  # a signal (or writes that failed): the sweep stops too
         print(stop.report(), file=sys.stderr)
         sys.exit(stop.exit_code)
     except Refused as error:  # a bad value, a taken directory, resume=<dir> of no run, ...

@@ -303,3 +303,19 @@ def test_a_diverged_run_stops_with_its_files_and_exit_status_3(tmp_path, train_p
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["diverged_at"] == 250 and summary["steps"] == 250
     assert not summary["completed"] and not summary["interrupted"]
+
+
+def test_a_diverged_job_does_not_end_its_sweep(tmp_path, train_py, capsys):
+    """In a ``-m`` sweep a diverged job is one result: its files and its line are written, and
+    the jobs after it run (a signal still ends the sweep)."""
+    train_py(
+        "-m", "algo=vdn", "algo.step=per_robot", "robots=8,2", "num_envs=8", "total_steps=500",
+        "log_interval=250", "eval_interval=0", "progress=false", f"hydra.sweep.dir={tmp_path}",
+    )  # fmt: skip
+    assert "diverged at step 250 of 500" in capsys.readouterr().err
+    summaries = {
+        next(part for part in p.parts if part.startswith("robots_")): json.loads(p.read_text())
+        for p in tmp_path.glob("**/summary.json")
+    }
+    assert summaries["robots_8"]["diverged_at"] == 250 and not summaries["robots_8"]["completed"]
+    assert summaries["robots_2"]["completed"] and summaries["robots_2"]["diverged_at"] is None
