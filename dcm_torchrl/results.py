@@ -97,7 +97,9 @@ def group_runs(
     so that it is not counted as one more seed."""
     groups: dict[tuple, RunGroup] = {}
     for s in summaries:
-        if not s.get("completed", False):
+        # A run stopped by its divergence (on_divergence=stop) did not complete, and counts.
+        stopped_diverged = s.get("diverged_at") is not None and not s.get("interrupted")
+        if not s.get("completed", False) and not stopped_diverged:
             continue
         if "run_seeds" in s:
             warn(
@@ -119,6 +121,9 @@ def group_runs(
             )
         key = (s["env"], s["robots"], s.get("label", s["algo"]))
         g = groups.setdefault(key, RunGroup(*key, metric=key_metric))
+        if not s.get("completed", False):  # stopped where it diverged: a shorter curve
+            g.diverged.append(s["run_dir"])
+            continue
         curve = [float("nan") if v is None else v for v in history[key_metric]]  # null = NaN
         if g.steps and history["step"] != g.steps:
             raise ValueError(

@@ -92,7 +92,8 @@ def _summary(seed: int, curve: list, diverged_at=None) -> dict:
 
 def test_compare_counts_each_run_once_and_skips_what_it_cannot_use(tmp_path, capsys):
     """Issue 12, item 6: overlapping paths count a run once; an empty or broken summary.json is
-    named and skipped, the report goes on; a diverged (NaN) run is counted apart, not averaged."""
+    named and skipped, the report goes on; a diverged (NaN) run is counted apart, not averaged,
+    and so is one stopped where it diverged (on_divergence=stop: not completed)."""
     sweep = tmp_path / "sweep"
     for seed in range(3):
         run = sweep / "moving_target" / "robots_2" / "dcm" / f"seed_{seed}"
@@ -101,6 +102,11 @@ def test_compare_counts_each_run_once_and_skips_what_it_cannot_use(tmp_path, cap
     diverged = sweep / "moving_target" / "robots_2" / "dcm" / "seed_3"
     diverged.mkdir()
     (diverged / "summary.json").write_text(json.dumps(_summary(3, [1.0, None, None], 150)))
+    stopped = sweep / "moving_target" / "robots_2" / "dcm" / "seed_4"  # on_divergence=stop
+    stopped.mkdir()
+    summary = _summary(4, [1.0], 100) | {"completed": False, "interrupted": False}
+    summary["history"]["step"] = [100]  # stopped at its divergence: a shorter curve
+    (stopped / "summary.json").write_text(json.dumps(summary))
     (sweep / "empty").mkdir()
     (sweep / "empty" / "summary.json").write_text("")
     (sweep / "foreign").mkdir()
@@ -109,11 +115,11 @@ def test_compare_counts_each_run_once_and_skips_what_it_cannot_use(tmp_path, cap
     paths = [str(sweep), str(sweep / "moving_target"), "--out", str(tmp_path / "cmp")]
     assert load_script("compare").main(paths) == 0
     captured = capsys.readouterr()
-    assert "| moving_target | 2 | dcm | 3 (+1 diverged) |" in captured.out
+    assert "| moving_target | 2 | dcm | 3 (+2 diverged) |" in captured.out
     assert f"skipping {sweep / 'empty' / 'summary.json'}" in captured.err
     assert f"skipping {sweep / 'foreign' / 'summary.json'}: not a run summary" in captured.err
     (row,) = json.loads((tmp_path / "cmp" / "table.json").read_text())
-    assert (row["seeds"], row["diverged"]) == (3, 1)
+    assert (row["seeds"], row["diverged"]) == (3, 2)
     assert row["mean"] == pytest.approx(sum(final_value([1.0, 2.0, 3.0 + s]) for s in range(3)) / 3)
 
 
