@@ -291,8 +291,8 @@ def format_fisher(rows: list[dict]) -> str:
 
 def per_seed_rows(summaries: list[dict]) -> list[dict]:
     """Per (env, robots, label): each seed's greedy evaluation at the end (success metric, and
-    mean steps to finish a task over the shortest solution, NaN where none finished or the env
-    has no shortest solution), for the completed single-seed runs that did not diverge."""
+    mean steps to finish a task over the shortest solution: NaN where none finished, None where
+    the env has no shortest solution), for the completed single-seed runs that did not diverge."""
     groups: dict[tuple, dict[int, tuple[float, float]]] = defaultdict(dict)
     for s in summaries:
         if not s.get("completed", False) or "run_seeds" in s or s.get("diverged_at") is not None:
@@ -302,7 +302,10 @@ def per_seed_rows(summaries: list[dict]) -> list[dict]:
         if greedy is None:
             continue
         ratio = final.get("eval/steps_to_finish_over_shortest")
-        ratio = float("nan") if ratio is None or not greedy > 0 else float(ratio)
+        if "eval/steps_to_finish_over_shortest" not in final:
+            ratio = None  # the env has no shortest solution (the moving target)
+        else:
+            ratio = float("nan") if ratio is None or not greedy > 0 else float(ratio)
         groups[(s["env"], s["robots"], s.get("label", s["algo"]))][s["seed"]] = (greedy, ratio)
     rows = []
     for (env, robots, label), seeds in sorted(groups.items()):
@@ -310,7 +313,8 @@ def per_seed_rows(summaries: list[dict]) -> list[dict]:
         ratios = [r for _, r in ordered]
         rows.append({"env": env, "robots": robots, "label": label, "seeds": sorted(seeds),
                      "greedy": [g for g, _ in ordered], "ratio": ratios,
-                     "within": sum(1 for r in ratios if r <= WITHIN_OPTIMUM + 1e-9)})  # fmt: skip
+                     "within": None if all(r is None for r in ratios)
+                     else sum(1 for r in ratios if r is not None and r <= WITHIN_OPTIMUM + 1e-9)})  # fmt: skip
     return rows
 
 
@@ -323,10 +327,14 @@ def format_per_seed(rows: list[dict]) -> str:
     for r in rows:
         seeds = _seed_range(r["seeds"])
         greedy = ", ".join(f"{g:.1f}" for g in r["greedy"])
-        ratio = ", ".join("-" if x != x else f"{x:.2f}" for x in r["ratio"])
+        if r["within"] is None:  # no shortest solution to compare with
+            ratio, within = "n/a", "n/a"
+        else:
+            ratio = ", ".join("-" if x is None or x != x else f"{x:.2f}" for x in r["ratio"])
+            within = f"{r['within']} of {len(r['seeds'])}"
         lines.append(
             f"| {r['env']} | {r['robots']} | {r['label']} | {seeds} | {greedy} | {ratio} | "
-            f"{r['within']} of {len(r['seeds'])} |"
+            f"{within} |"
         )
     return "\n".join(lines)
 

@@ -250,3 +250,17 @@ def test_compare_prints_the_seeds_and_fishers_test(tmp_path, capsys):
     )
     assert f"iql 1 of 4, dcm 3 of 4; Fisher exact test (two-sided) p = {p:.2g}" in out
     assert load_script("compare").main([str(tmp_path), "--fisher", "dcm", "vdn"]) == 1
+
+
+def test_per_seed_says_n_a_where_the_env_has_no_shortest_solution(tmp_path, capsys):
+    """The moving target has no shortest solution: its ratio column is n/a, not '0 of N'."""
+    summary = _box_summary("iql", 5, 90.0, None) | {"env": "moving_target", "robots": 8}
+    summary["success_metric"] = "captures_per_1000_steps"
+    summary["history"] = {"step": [100, 200], "captures_per_1000_steps": [80.0, 90.0]}
+    summary["final"] = {"eval/captures_per_1000_steps": 90.0}
+    run = tmp_path / "moving_target" / "robots_8" / "iql" / "seed_5"
+    run.mkdir(parents=True)
+    (run / "summary.json").write_text(json.dumps(summary))
+    capsys.readouterr()
+    assert load_script("compare").main([str(tmp_path), "--per-seed", "--out", str(tmp_path)]) == 0
+    assert "| moving_target | 8 | iql | 5 | 90.0 | n/a | n/a |" in capsys.readouterr().out
