@@ -63,8 +63,9 @@ def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: i
     )
 
     def job(experiment: str, length: int, *overrides: str) -> Job:
-        """``length`` joint steps, evaluated greedily five times."""
-        evaluation = (f"eval_interval={max(length // 5, 1)}", "eval_steps=1000")
+        """``length`` joint steps, evaluated greedily five times (1000 steps each)."""
+        # quick: short evaluations, the pipeline is tested, not the numbers
+        evaluation = (f"eval_interval={max(length // 5, 1)}", f"eval_steps={50 if quick else 1000}")
         return Job(experiment, (*overrides, f"total_steps={length}", *common, *evaluation))
 
     # The moving target with the paper's alpha, gamma and T (preset=paper: the DCM default now
