@@ -2,8 +2,11 @@
 
 ``torch.utils.tensorboard.SummaryWriter`` starts a background thread per event file, which is
 fine for one run and not for a thousand independent runs in one process. This writer frames the
-same ``Event`` protos with TensorBoard's ``RecordWriter`` directly; TensorBoard, and
-``EventAccumulator``, read the files like any other.
+same ``Event`` protos as TensorBoard's ``RecordWriter`` does (length, data, each with its masked
+CRC-32C); TensorBoard, and ``EventAccumulator``, read the files like any other. The checksum is
+the ``crc32c`` package's (C, hardware-accelerated: 0.14 us for an 800-byte event, where
+TensorBoard's pure-Python fallback without TensorFlow takes about 100 us, the whole cost of
+logging a thousand runs); without that package, TensorBoard's.
 
 Besides scalars and images a run writes, into its own event file, what TensorBoard's HPARAMS
 tab reads: its hyper-parameters (:func:`run_hparams`, a session start at step 0), its final
@@ -17,13 +20,28 @@ sub-directory, which splits a run in two.
 from __future__ import annotations
 
 import socket
+import struct
 import time
 from pathlib import Path
 
 from tensorboard.compat.proto import event_pb2, summary_pb2
+from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c as _tb_masked_crc
 from tensorboard.plugins.hparams import api_pb2, metadata, plugin_data_pb2
-from tensorboard.summary.writer.record_writer import RecordWriter
 from torch.utils.tensorboard.summary import image, scalar, text
+
+try:  # C CRC-32C; the same checksum as TensorBoard's pure-Python one (tested)
+    from crc32c import crc32c as _crc32c
+except ImportError:  # pragma: no cover - a platform without the crc32c wheel
+    _crc32c = None
+
+
+def masked_crc(data: bytes) -> int:
+    """TFRecord's masked CRC-32C of ``data`` (what TensorBoard checks on reading)."""
+    if _crc32c is None:
+        return _tb_masked_crc(data)
+    crc = _crc32c(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
 
 #: Config keys that say how a run is run, not what is trained: left out of the HPARAMS table.
 OPERATIONAL_KEYS = frozenset(
@@ -89,19 +107,31 @@ class ScalarWriter:
         run_dir.mkdir(parents=True, exist_ok=True)
         name = f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}"
         self._file = open(run_dir / name, "wb")  # noqa: SIM115 (closed in close())
-        self._writer = RecordWriter(self._file)
         self._write(event_pb2.Event(wall_time=time.time(), file_version="brain.Event:2"))
         if purge_step is not None:
             start = event_pb2.SessionLog(status=event_pb2.SessionLog.START)
             self._write(event_pb2.Event(wall_time=time.time(), step=purge_step, session_log=start))
 
     def _write(self, event: event_pb2.Event) -> None:
-        self._writer.write(event.SerializeToString())
+        data = event.SerializeToString()
+        header = struct.pack("<Q", len(data))  # TFRecord: length, its CRC, data, its CRC
+        crc = struct.pack("<I", masked_crc(header)), struct.pack("<I", masked_crc(data))
+        self._file.write(header + crc[0] + data + crc[1])
 
     def add_scalar(self, tag: str, value: float, step: int) -> None:
         self._write(
             event_pb2.Event(wall_time=time.time(), step=int(step), summary=scalar(tag, value))
         )
+
+    def add_scalars(self, values: dict[str, float], step: int) -> None:
+        """Several scalars of one step as one event (``simple_value`` each, as
+        :meth:`add_scalar` writes them; TensorBoard reads the same points). A window of a
+        thousand runs is then a thousand events, not tens of thousands."""
+        value = summary_pb2.Summary.Value
+        summary = summary_pb2.Summary(
+            value=[value(tag=tag, simple_value=float(v)) for tag, v in values.items()]
+        )
+        self._write(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
 
     def add_image(self, tag: str, picture, step: int) -> None:
         """An RGB image ``uint8 [H, W, 3]`` (a numpy array), PNG-encoded as TensorBoard's
@@ -151,9 +181,9 @@ class ScalarWriter:
         self._write(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
 
     def flush(self) -> None:
-        self._writer.flush()
+        self._file.flush()
 
     def close(self) -> None:
         if not self._file.closed:
-            self._writer.flush()
+            self._file.flush()
             self._file.close()

@@ -18,7 +18,7 @@ import os
 import shutil
 from pathlib import Path
 
-from omegaconf import OmegaConf
+import yaml
 
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.errors import RunDirectoryBusy, RunExists
@@ -128,13 +128,36 @@ def run_dirs(run_dir: Path, cfg: TrainConfig) -> list[Path]:
     return [run_dir / f"seed_{s}" for s in cfg.run_seeds]
 
 
+#: libyaml's emitter where PyYAML was built with it (the wheels are), else PyYAML's own.
+_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+
+
+def _plain(node):
+    """``node`` with tuples as lists, as OmegaConf would write them."""
+    if isinstance(node, dict):
+        return {key: _plain(value) for key, value in node.items()}
+    if isinstance(node, (list, tuple)):
+        return [_plain(value) for value in node]
+    return node
+
+
 def config_yaml(config: dict) -> str:
-    """The resolved config as ``config.yaml`` (and TensorBoard's TEXT tab) hold it."""
-    return OmegaConf.to_yaml(OmegaConf.create(config))
+    """The resolved config as ``config.yaml`` (and TensorBoard's TEXT tab) hold it: the text
+    ``OmegaConf.to_yaml`` writes (tested), emitted by PyYAML directly, since a thousand runs
+    in one process write a thousand of them (OmegaConf's wrapping costs 3.5 ms a config,
+    libyaml 0.25 ms)."""
+    return yaml.dump(
+        _plain(config),
+        Dumper=_DUMPER,
+        default_flow_style=False,
+        sort_keys=False,
+        allow_unicode=True,
+    )
 
 
-def write_config(run_dir: Path, config: dict) -> None:
-    write_text(run_dir / "config.yaml", config_yaml(config))
+def write_config(run_dir: Path, config: dict | str) -> None:
+    """``config.yaml``: a config dict, or its :func:`config_yaml` text."""
+    write_text(run_dir / "config.yaml", config if isinstance(config, str) else config_yaml(config))
 
 
 def write_results(run_dir: Path, table_state: dict, summary: dict) -> list[str]:

@@ -229,14 +229,15 @@ class Trainer:
         writers = []
         for r, d in enumerate(dirs):
             config = self._config_dict(r if separate else None)
+            text = None if resumed else config_yaml(config)  # once: a file and a TEXT entry
             if not resumed:
                 prepare_run_dir(d, self.cfg.exists)
-                write_config(d, config)
+                write_config(d, text)
                 if r > 0:
                     checkpoint.point_to_batch(d, dirs[0])
             writer = ScalarWriter(d, purge_step=self.step_count + 1 if resumed else None)
             if not resumed:  # a resumed run's first event file holds these already
-                writer.add_config(config_yaml(config))
+                writer.add_config(text)
                 writer.start_session(run_hparams(config))
             writers.append(writer)
         for name, text in (record or {}).items():
@@ -492,18 +493,18 @@ class Trainer:
         if not writers:
             return
         step = self.step_count
-        if len(writers) == len(windows):
+        if len(writers) == len(windows):  # one event per run and window
+            tags = {key: tag(key) for key in windows[0]}  # the runs log the same keys
             for writer, window in zip(writers, windows, strict=True):
-                for key, value in window.items():
-                    if not math.isnan(value):
-                        writer.add_scalar(tag(key), value, step)
+                values = {tags.get(k) or tag(k): v for k, v in window.items() if not math.isnan(v)}
+                writer.add_scalars(values, step)
                 writer.flush()
             return
-        writer = writers[0]
+        writer, values = writers[0], {}
         for key, (mean, std) in mean_std_by_key(windows).items():
             if not math.isnan(mean):
-                writer.add_scalar(tag(key), mean, step)
-                writer.add_scalar(tag(f"{key}_std"), std, step)
+                values[tag(key)], values[tag(f"{key}_std")] = mean, std
+        writer.add_scalars(values, step)
         writer.flush()
 
     def _check_finite(self) -> None:

@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers import config as helpers_config
 from helpers import load_script, registered
 from hydra.core.config_store import ConfigStore
 from hydra.errors import ConfigCompositionException
@@ -277,3 +278,20 @@ def test_cuda_is_refused_by_name_where_there_is_none():
     else:
         with pytest.raises(ValueError, match=r"device=cuda is not available here"):
             compose_config(["device=cuda"])
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [["robots=8"], ["env=box_pushing", "algo=iql", "q=mlp"], ["env=box_pushing_rooms", "robots=3"],
+     ["algo=vdn", "algo.beta=0.1", "preset=paper"], ["algo=reference"], ["runs=4"]],
+)  # fmt: skip
+def test_config_yaml_is_the_text_omegaconf_writes(overrides):
+    """config.yaml is emitted by PyYAML directly (fast enough for 1024 runs in one process);
+    its text is OmegaConf's, so it reads back into the same config."""
+    from dataclasses import asdict
+
+    from dcm_torchrl.rundir import config_yaml
+
+    config = asdict(helpers_config(*overrides))
+    assert config_yaml(config) == OmegaConf.to_yaml(OmegaConf.create(config))
+    assert config_yaml({"a": (1, 2), "b": {"c": None}}) == "a:\n- 1\n- 2\nb:\n  c: null\n"

@@ -173,3 +173,19 @@ def test_the_resolved_config_is_in_the_text_tab(sweep):
     written = (run_dir / "config.yaml").read_text()
     assert [line.removeprefix("    ") for line in shown.splitlines()] == written.splitlines()
     assert session_events(run_dir) == ["start", "end:STATUS_SUCCESS"]
+
+
+def test_the_event_checksum_is_tensorboards():
+    """The writer's CRC (the crc32c package, in C) is TensorBoard's masked CRC-32C, so the
+    files read back (every other test here reads them with TensorBoard itself)."""
+    import random
+
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+
+    from dcm_torchrl import logging as event_log
+
+    assert event_log._crc32c is not None  # the fast path is installed (a dependency)
+    rng = random.Random(0)
+    for size in (0, 1, 7, 8, 100, 1000):
+        data = bytes(rng.randrange(256) for _ in range(size))
+        assert event_log.masked_crc(data) == masked_crc32c(data)
