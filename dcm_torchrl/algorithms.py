@@ -15,7 +15,7 @@ runs through the same loop and logs the same curves.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +29,7 @@ from dcm_torchrl.config import (
     IQLConfig,
     MLPQConfig,
     ReferenceConfig,
+    RegistryView,
     TableQConfig,
     TabularQConfig,
     VDNConfig,
@@ -351,7 +352,7 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 
 #: config name -> config dataclass, read off the registry.
-ALGO_CONFIGS: dict[str, type] = {name: a.config for name, a in ALGORITHMS.items()}
+ALGO_CONFIGS: Mapping[str, type] = RegistryView(ALGORITHMS, "config")
 
 
 def algorithm(name: str) -> Algorithm:

@@ -39,10 +39,10 @@ PACKAGE = "dcm_torchrl"
 CHECKPOINTS = "checkpoints"
 _NAME = re.compile(r"step_(\d+)\.pt")
 
-#: Keys a resumed run may change: none of them changes a number the run computes.
 #: Keys that record how a config was made, not what the run does (``presets_applied``: the
 #: presets' values are in the config itself); an older checkpoint has none of them.
 RECORDS = ("presets_applied",)
+#: Keys a resumed run may change: none of them changes a number the run computes.
 RESUMABLE_CHANGES = (
     "total_steps",
     "progress",

@@ -118,15 +118,14 @@ def register_algorithm(name: str, config: type, build, theory=None) -> None:
     :func:`~dcm_torchrl.algorithms.make_learner` with a TD loss of your own), and optionally
     the :class:`~dcm_torchrl.algorithms.Theory` the theory tool linearises it by
     (docs/extending.md)."""
-    from dcm_torchrl.algorithms import ALGO_CONFIGS, Algorithm
+    from dcm_torchrl.algorithms import Algorithm
     from dcm_torchrl.config import TabularQConfig
 
     if not issubclass(config, TabularQConfig):
         raise TypeError(f"algo={name}: {config.__name__} must extend TabularQConfig")
     if config.name != name:
         raise ValueError(f"algo={name}: {config.__name__}.name is {config.name!r}, not {name!r}")
-    ALGORITHMS[name] = Algorithm(config, build, theory)
-    ALGO_CONFIGS[name] = config
+    ALGORITHMS[name] = Algorithm(config, build, theory)  # ALGO_CONFIGS is a view of it
     register_configs()
 
 
@@ -145,8 +144,7 @@ def register_env(env_class: type) -> None:
     config = getattr(env_class, "Config", None)
     if not (isinstance(config, type) and issubclass(config, GridTaskConfig)):
         raise TypeError(f"{env_class.__name__}.Config must be a dataclass extending GridTaskConfig")
-    ENVS[config.name] = env_class
-    ENV_CONFIGS[config.name] = config
+    ENVS[config.name] = env_class  # ENV_CONFIGS is a view of it
     register_configs()
 
 

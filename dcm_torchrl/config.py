@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -30,6 +31,7 @@ from dcm_torchrl.rng import run_seeds
 
 __all__ = [
     "ENV_CONFIGS",
+    "RegistryView",
     "AnalyzeConfig",
     "BoxPushingConfig",
     "DCMConfig",
@@ -403,5 +405,23 @@ def validated(cfg: DictConfig):
     return config
 
 
+class RegistryView(Mapping):
+    """``name -> getattr(entry, attribute)`` over a registry dict, read-only and always in step
+    with it: a name registered later (``dcm_torchrl.compose.register_env``) is in it at once,
+    with no second dict to keep up to date."""
+
+    def __init__(self, registry: Mapping[str, Any], attribute: str):
+        self._registry, self._attribute = registry, attribute
+
+    def __getitem__(self, name: str):
+        return getattr(self._registry[name], self._attribute)
+
+    def __iter__(self):
+        return iter(self._registry)
+
+    def __len__(self) -> int:
+        return len(self._registry)
+
+
 #: Registry: env config name -> schema (each environment class names its own config).
-ENV_CONFIGS: dict[str, type] = {name: env.Config for name, env in ENVS.items()}
+ENV_CONFIGS: Mapping[str, type] = RegistryView(ENVS, "Config")

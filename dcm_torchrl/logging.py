@@ -27,7 +27,7 @@ from pathlib import Path
 from tensorboard.compat.proto import event_pb2, summary_pb2
 from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c as _tb_masked_crc
 from tensorboard.plugins.hparams import api_pb2, metadata, plugin_data_pb2
-from torch.utils.tensorboard.summary import image, scalar, text
+from torch.utils.tensorboard.summary import image, text
 
 try:  # C CRC-32C; the same checksum as TensorBoard's pure-Python one (tested)
     from crc32c import crc32c as _crc32c
@@ -118,15 +118,10 @@ class ScalarWriter:
         crc = struct.pack("<I", masked_crc(header)), struct.pack("<I", masked_crc(data))
         self._file.write(header + crc[0] + data + crc[1])
 
-    def add_scalar(self, tag: str, value: float, step: int) -> None:
-        self._write(
-            event_pb2.Event(wall_time=time.time(), step=int(step), summary=scalar(tag, value))
-        )
-
     def add_scalars(self, values: dict[str, float], step: int) -> None:
-        """Several scalars of one step as one event (``simple_value`` each, as
-        :meth:`add_scalar` writes them; TensorBoard reads the same points). A window of a
-        thousand runs is then a thousand events, not tens of thousands."""
+        """The scalars of one step, as one event (a ``simple_value`` each, as
+        ``SummaryWriter.add_scalar`` writes them; TensorBoard reads the same points). A window
+        of a thousand runs is then a thousand events, not tens of thousands."""
         value = summary_pb2.Summary.Value
         summary = summary_pb2.Summary(
             value=[value(tag=tag, simple_value=float(v)) for tag, v in values.items()]

@@ -97,9 +97,10 @@ def group_runs(
     so that it is not counted as one more seed."""
     groups: dict[tuple, RunGroup] = {}
     for s in summaries:
-        # A run stopped by its divergence (on_divergence=stop) did not complete, and counts.
-        stopped_diverged = s.get("diverged_at") is not None and not s.get("interrupted")
-        if not s.get("completed", False) and not stopped_diverged:
+        # A diverged run counts, in its row, whether it trained on or stopped there
+        # (on_divergence=stop: not completed); an interrupted or unfinished one does not.
+        diverged = s.get("diverged_at") is not None
+        if not s.get("completed", False) and not (diverged and not s.get("interrupted")):
             continue
         if "run_seeds" in s:
             warn(
@@ -121,20 +122,17 @@ def group_runs(
             )
         key = (s["env"], s["robots"], s.get("label", s["algo"]))
         g = groups.setdefault(key, RunGroup(*key, metric=key_metric))
-        if not s.get("completed", False):  # stopped where it diverged: a shorter curve
+        curve = [float("nan") if v is None else v for v in history[key_metric]]  # null = NaN
+        if diverged or any(map(math.isinf, curve)):
+            # Kept out of the statistics, counted in the row. (A NaN point alone is no sign of
+            # divergence: a dQ window without updates is NaN by design.)
             g.diverged.append(s["run_dir"])
             continue
-        curve = [float("nan") if v is None else v for v in history[key_metric]]  # null = NaN
         if g.steps and history["step"] != g.steps:
             raise ValueError(
                 f"runs of {key} log at different steps; compare runs of the same length"
             )
         g.steps = history["step"]
-        if s.get("diverged_at") is not None or any(map(math.isinf, curve)):
-            # Kept out of the statistics, counted in the row. (A NaN point alone is no sign of
-            # divergence: a dQ window without updates is NaN by design.)
-            g.diverged.append(s["run_dir"])
-            continue
         g.curves.append(curve)
         g.finals.append(final_value(curve, final_fraction))
         g.means.append(sum(curve) / len(curve))
@@ -301,20 +299,20 @@ def per_seed_rows(summaries: list[dict]) -> list[dict]:
         greedy = final.get(f"eval/{s['success_metric']}")
         if greedy is None:
             continue
-        ratio = final.get("eval/steps_to_finish_over_shortest")
-        if "eval/steps_to_finish_over_shortest" not in final:
-            ratio = None  # the env has no shortest solution (the moving target)
-        else:
-            ratio = float("nan") if ratio is None or not greedy > 0 else float(ratio)
+        ratio = None  # the env has no shortest solution (the moving target)
+        if "eval/steps_to_finish_over_shortest" in final:
+            value = final["eval/steps_to_finish_over_shortest"]
+            ratio = float("nan") if value is None or not greedy > 0 else float(value)
         groups[(s["env"], s["robots"], s.get("label", s["algo"]))][s["seed"]] = (greedy, ratio)
     rows = []
     for (env, robots, label), seeds in sorted(groups.items()):
         ordered = [seeds[k] for k in sorted(seeds)]
         ratios = [r for _, r in ordered]
+        known = [r for r in ratios if r is not None]
+        within = sum(1 for r in known if r <= WITHIN_OPTIMUM + 1e-9) if known else None
         rows.append({"env": env, "robots": robots, "label": label, "seeds": sorted(seeds),
                      "greedy": [g for g, _ in ordered], "ratio": ratios,
-                     "within": None if all(r is None for r in ratios)
-                     else sum(1 for r in ratios if r is not None and r <= WITHIN_OPTIMUM + 1e-9)})  # fmt: skip
+                     "within": within})  # fmt: skip
     return rows
 
 

@@ -155,9 +155,9 @@ def config_yaml(config: dict) -> str:
     )
 
 
-def write_config(run_dir: Path, config: dict | str) -> None:
-    """``config.yaml``: a config dict, or its :func:`config_yaml` text."""
-    write_text(run_dir / "config.yaml", config if isinstance(config, str) else config_yaml(config))
+def write_config(run_dir: Path, config_text: str) -> None:
+    """``config.yaml``: the :func:`config_yaml` text of the run's config."""
+    write_text(run_dir / "config.yaml", config_text)
 
 
 def write_results(run_dir: Path, table_state: dict, summary: dict) -> list[str]:

@@ -132,7 +132,6 @@ def hydra_record(cfg: DictConfig, hydra_cfg) -> dict[str, str]:
 
 def _in_multirun() -> bool:
     """Whether this job is one of a ``-m`` sweep (Hydra's run mode)."""
-    from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
     return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN

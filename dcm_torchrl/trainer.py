@@ -228,17 +228,18 @@ class Trainer:
         resumed = self._resumed is not None
         writers = []
         for r, d in enumerate(dirs):
+            if resumed:  # its first event file holds the config and the HPARAMS start
+                writers.append(ScalarWriter(d, purge_step=self.step_count + 1))
+                continue
             config = self._config_dict(r if separate else None)
-            text = None if resumed else config_yaml(config)  # once: a file and a TEXT entry
-            if not resumed:
-                prepare_run_dir(d, self.cfg.exists)
-                write_config(d, text)
-                if r > 0:
-                    checkpoint.point_to_batch(d, dirs[0])
-            writer = ScalarWriter(d, purge_step=self.step_count + 1 if resumed else None)
-            if not resumed:  # a resumed run's first event file holds these already
-                writer.add_config(text)
-                writer.start_session(run_hparams(config))
+            text = config_yaml(config)  # once: config.yaml and the TEXT tab
+            prepare_run_dir(d, self.cfg.exists)
+            write_config(d, text)
+            if r > 0:
+                checkpoint.point_to_batch(d, dirs[0])
+            writer = ScalarWriter(d)
+            writer.add_config(text)
+            writer.start_session(run_hparams(config))
             writers.append(writer)
         for name, text in (record or {}).items():
             write_text(Path(run_dir) / name, text)
@@ -347,8 +348,7 @@ class Trainer:
         then the file closed. An interrupted run writes neither: its numbers are not final,
         and the resumed run, which drops what was logged after the checkpoint, writes them."""
         if not summary["interrupted"]:
-            for tag, value in final_metrics(summary).items():
-                writer.add_scalar(tag, value, self.step_count)
+            writer.add_scalars(final_metrics(summary), self.step_count)
             writer.end_session(self.step_count, summary["completed"] and not summary["diverged_at"])
         writer.close()
 
@@ -494,9 +494,8 @@ class Trainer:
             return
         step = self.step_count
         if len(writers) == len(windows):  # one event per run and window
-            tags = {key: tag(key) for key in windows[0]}  # the runs log the same keys
             for writer, window in zip(writers, windows, strict=True):
-                values = {tags.get(k) or tag(k): v for k, v in window.items() if not math.isnan(v)}
+                values = {tag(k): v for k, v in window.items() if not math.isnan(v)}
                 writer.add_scalars(values, step)
                 writer.flush()
             return

@@ -21,8 +21,7 @@ def ext():
     """The example module, imported (which registers its three parts), and unregistered after."""
     from hydra.core.config_store import ConfigStore
 
-    from dcm_torchrl.algorithms import ALGO_CONFIGS, ALGORITHMS
-    from dcm_torchrl.config import ENV_CONFIGS
+    from dcm_torchrl.algorithms import ALGORITHMS
     from dcm_torchrl.envs import ENVS
     from dcm_torchrl.objectives.correlation import CORRELATIONS, MATRICES
 
@@ -32,9 +31,8 @@ def ext():
     finally:
         sys.path.remove(str(EXAMPLES))
     yield extensions
-    for registry, name in ((ENVS, "rendezvous"), (ENV_CONFIGS, "rendezvous"),
-                           (ALGORITHMS, "team_iql"), (ALGO_CONFIGS, "team_iql"),
-                           (MATRICES, "ring")):  # fmt: skip
+    # (ENV_CONFIGS and ALGO_CONFIGS are views of ENVS and ALGORITHMS)
+    for registry, name in ((ENVS, "rendezvous"), (ALGORITHMS, "team_iql"), (MATRICES, "ring")):
         registry.pop(name, None)
     CORRELATIONS.remove("ring")
     repo = ConfigStore.instance().repo
