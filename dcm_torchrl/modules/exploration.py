@@ -94,6 +94,18 @@ def greedy_random_ties(q: torch.Tensor, generator: Random, stream: int = 0) -> t
 GREEDY_STREAM = 2
 
 
+def sized_for(rng: CounterRNG, seeds: list[int], rows: int) -> CounterRNG:
+    """``rng`` with the keys of a batch of ``rows`` environments, ``len(seeds)`` runs of
+    ``rows / len(seeds)`` each (run-major, :func:`~dcm_torchrl.rng.env_keys`); the keys are
+    made again only when the batch size changes."""
+    if rng.keys.numel() != rows:
+        runs = len(seeds)
+        if rows % runs:
+            raise ValueError(f"batch of {rows} rows does not split into {runs} runs")
+        rng.keys = env_keys(seeds, rows // runs, device=rng.device)
+    return rng
+
+
 class RandomTies:
     """The greedy action of ``q [K, ..., A]`` (``[A]``: one row), ties broken uniformly at
     random: :func:`greedy_random_ties` from a stream of its own, one draw per call.
@@ -109,11 +121,7 @@ class RandomTies:
         self.rng = CounterRNG(torch.zeros(0, dtype=torch.int64, device=torch.device(device)))
 
     def __call__(self, q: torch.Tensor) -> torch.Tensor:
-        rows, runs = _rows(q).shape[0], len(self.seeds)
-        if self.rng.keys.numel() != rows:
-            if rows % runs:
-                raise ValueError(f"batch of {rows} rows does not split into {runs} runs")
-            self.rng.keys = env_keys(self.seeds, rows // runs, device=self.rng.device)
+        sized_for(self.rng, self.seeds, _rows(q).shape[0])
         action = greedy_random_ties(q, self.rng, GREEDY_STREAM)
         self.rng.advance()
         return action
@@ -218,12 +226,7 @@ class _ActionSelector(TensorDictModuleBase):
 
     def generator_for(self, rows: int) -> CounterRNG:
         """The stream for a batch of ``rows`` environments (keys made when the size changes)."""
-        if self.rng.keys.numel() != rows:
-            runs = len(self.seeds)
-            if rows % runs:
-                raise ValueError(f"batch of {rows} rows does not split into {runs} runs")
-            self.rng.keys = env_keys(self.seeds, rows // runs, device=self.device)
-        return self.rng
+        return sized_for(self.rng, self.seeds, rows)
 
     def _draw(self, q: torch.Tensor, fn) -> torch.Tensor:
         rng = self.generator_for(_rows(q).shape[0])
