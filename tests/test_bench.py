@@ -32,10 +32,15 @@ import torch._dynamo.utils
 from helpers import place
 
 from dcm_torchrl.benchmark import COMPILED, LEVELS, NEURAL, harness, neural
-from dcm_torchrl.benchmark.references import PythonMovingTarget, TorchMovingTarget
+from dcm_torchrl.benchmark.references import (
+    CarefulMovingTarget,
+    PythonMovingTarget,
+    TorchMovingTarget,
+)
 from dcm_torchrl.benchmark.report import fmt_rate, fmt_ratio
 from dcm_torchrl.config import ENV_CONFIGS, MLPQConfig
 from dcm_torchrl.envs import MovingTargetEnv, make_env
+from dcm_torchrl.rng import CounterRNG
 from dcm_torchrl.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,6 +55,7 @@ def _load_script(name: str):
 
 
 bench = _load_script("bench")
+CAREFUL_TITLE = "Against the careful reference (c), eager torch written for speed (moving target)"
 HOLD = MovingTargetEnv(n_robots=1).holding_state  # 361 on the default 10 x 10 grid
 TINY = ("--repeats", "1", "--seconds", "0.01")  # one repetition of ~10 ms per measurement
 
@@ -151,6 +157,7 @@ def test_smallest_run_writes_json_and_markdown(eager_run):
             expected.add(("torchrl", env, "env", B, 2))
     for B in (1, 4):
         expected |= {("raw_torch", "moving_target", lv, B, 2) for lv in LEVELS}
+        expected.add(("careful", "moving_target", "train", B, 2))
     expected |= {("python", "moving_target", lv, 1, 2) for lv in LEVELS}
     assert set(seen) == expected and set(seen.values()) == {1}  # each measured exactly once
     for r in data["results"]:
@@ -183,8 +190,14 @@ def test_ratios_are_the_ratios_of_the_measured_rates(eager_run):
             py = _rate(rows, "python", env, level, 1, n)  # one environment, whatever B
             assert q["vs_raw_torch"] == pytest.approx(pkg / raw, rel=1e-12)
             assert q["vs_python"] == pytest.approx(pkg / py, rel=1e-12)
+            if level == "train":  # the careful reference is a whole step
+                careful = _rate(rows, "careful", env, "train", B, n)
+                assert q["vs_careful"] == pytest.approx(pkg / careful, rel=1e-12)
+            else:
+                assert q["vs_careful"] is None
         else:
             assert q["vs_raw_torch"] is None and q["vs_python"] is None
+            assert q["vs_careful"] is None
         if level == "env":  # TorchRL's API is timed at the env level only
             tl = _rate(rows, "torchrl", env, "env", B, n)
             assert q["vs_torchrl_api"] == pytest.approx(pkg / tl, rel=1e-12)
@@ -200,6 +213,7 @@ def test_tables_show_the_measured_numbers_and_their_ratios(eager_run):
     (title_b,) = [t for t in tables if t.startswith("Against reference (b)")]
     assert list(tables) == [
         "Package throughput (agent-steps/s, median)",
+        CAREFUL_TITLE,
         "Against reference (a), raw batched torch (moving target)",
         title_b,
         "Cost per agent-step, ns, `train` (moving_target): rows B, columns n",
@@ -221,6 +235,16 @@ def test_tables_show_the_measured_numbers_and_their_ratios(eager_run):
         train = rows[("package", key[0], "train", *key[1:])]
         assert r["ns/agent-step"] == f"{train['ns_per_agent_step']:,.0f}"  # the last level's
         assert r["peak MB"] == f"{train['peak_mem_mb']:.0f}"
+        assert COMPILED not in r
+
+    careful = tables[CAREFUL_TITLE]
+    assert [r["B"] for r in careful] == ["1", "4"]
+    for r in careful:
+        B, n = int(r["B"]), int(r["n"])
+        ref = _rate(rows, "careful", "moving_target", "train", B, n)
+        assert r["careful agent-steps/s"] == fmt_rate(ref)
+        expected = _rate(rows, "package", "moving_target", "train", B, n) / ref
+        assert r["train"] == fmt_ratio(expected)
         assert COMPILED not in r
 
     raw = tables["Against reference (a), raw batched torch (moving target)"]
@@ -299,7 +323,9 @@ def test_compiled_level_is_timed_once_with_its_ratio(compiled_run):
     # The fused step does the work of `train`, so it is compared with the references' train.
     raw = _rate(rows, "raw_torch", "moving_target", "train", 4, 2)
     py = _rate(rows, "python", "moving_target", "train", 1, 2)
+    careful = _rate(rows, "careful", "moving_target", "train", 4, 2)
     assert q["vs_raw_torch"] == pytest.approx(c["agent_steps_per_s"] / raw, rel=1e-12)
+    assert q["vs_careful"] == pytest.approx(c["agent_steps_per_s"] / careful, rel=1e-12)
     assert q["vs_python"] == pytest.approx(c["agent_steps_per_s"] / py, rel=1e-12)
     assert q["vs_torchrl_api"] is None
 
@@ -317,6 +343,8 @@ def test_compiled_level_appears_in_the_tables(compiled_run):
     assert pkg["ns/agent-step"] == f"{c['ns_per_agent_step']:,.0f}"  # of the last level
     (raw,) = tables["Against reference (a), raw batched torch (moving target)"]
     assert raw[COMPILED] == fmt_ratio(q["vs_raw_torch"])
+    (careful,) = tables[CAREFUL_TITLE]
+    assert careful[COMPILED] == fmt_ratio(q["vs_careful"])
     (cost,) = tables["Cost per agent-step, ns, `compiled` (moving_target): rows B, columns n"]
     assert cost["n=2"] == f"{c['ns_per_agent_step']:,.0f}"
     assert "Independent runs" not in md  # no --runs
@@ -826,3 +854,70 @@ def test_references_sample_from_the_boltzmann_distribution():
     py.q[4 * s : 4 * s + 4] = q.tolist()
     counts = Counter(py.act([s])[0] for _ in range(draws))
     assert [counts[a] / draws for a in range(4)] == pytest.approx(expected, abs=0.015)
+
+
+# ------------------------------------------------------------------ the careful reference
+class _PackageDraws:
+    """The careful reference's random quantities drawn from the package's own counter-based
+    streams (the env's and the policy's keys and clocks), in the order the package draws them:
+    the robots' uniforms (policy clock), the target's moves (env clock, then the clock moves
+    on, as ``env.step_tensors`` does), the reset's start states (env clock)."""
+
+    def __init__(self, env, policy):
+        self.env_rng = CounterRNG(env.rng.keys.clone(), counter=0)
+        self.policy_rng = CounterRNG(policy.rng.keys.clone(), counter=policy.rng.counter)
+        self.n = env.n_robots
+
+    def action_uniforms(self, out):
+        out.copy_(self.policy_rng.uniform((self.n,), 0))  # [B, n], stream 0 as BoltzmannPolicy
+        self.policy_rng.advance()
+
+    def target_moves(self, out):
+        out.copy_(self.env_rng.randint(5, (), MovingTargetEnv.STREAM_TARGET_MOVE))  # [B]
+        self.env_rng.advance()
+
+    def spawn(self, envs, cells, n):
+        bits = self.env_rng.bits((n + 1,), MovingTargetEnv.STREAM_SPAWN)[envs]  # [k, n + 1]
+        return (bits[:, 0] * cells) >> 32, (bits[:, 1:] * (cells - 1)) >> 32
+
+
+@pytest.mark.parametrize("B, n", [(64, 4), (16, 8)])
+def test_careful_reference_steps_exactly_like_the_package(B, n):
+    """Driven by the package's random streams, the careful reference goes through the same
+    states, actions, rewards, dones and Q tables as ``Trainer.train_step()`` (the default DCM
+    learner), bit for bit, for 300 steps with short episodes (so that partial resets, captures
+    and the mean over entries hit by several environments all happen)."""
+    cfg = harness.train_config("moving_target", B, n, "cpu")
+    cfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, max_steps=25))
+    trainer = Trainer(cfg)
+    env, learner = trainer.env, trainer.learner
+    draws = _PackageDraws(env, learner.policy)
+    ref = CarefulMovingTarget(B, n, max_steps=25, draws=draws)
+    draws.env_rng.counter = env.rng.counter  # the package's full reset moved its clock on
+    G = env.grid_size
+    table = learner.q_table.table.detach()  # [n, S, A]
+    events = Counter()
+    for _ in range(300):
+        obs = ref.obs.clone()
+        t = trainer.train_step()
+        ref.train_step()
+        assert torch.equal(obs.long(), t.observation)
+        assert torch.equal(ref.action, t.action)
+        assert torch.equal(ref.reward, t.reward)
+        assert torch.equal(ref.terminated, t.terminated)
+        assert torch.equal(ref.done, t.terminated | t.truncated)
+        state = env.state  # after the partial reset
+        assert torch.equal(
+            ref.cell.long(), state["position"][..., 0] * G + state["position"][..., 1]
+        )
+        assert torch.equal(ref.target.long(), state["target"][:, 0] * G + state["target"][:, 1])
+        assert torch.equal(ref.holding, state["waiting"])
+        assert torch.equal(ref.steps.long(), state["step_count"])
+        assert torch.equal(ref.obs.long(), env.observation()[0])
+        assert torch.equal(ref.q.view_as(table), table)
+        events["captures"] += int(t.terminated.sum())
+        events["truncations"] += int(t.truncated.sum())
+        events["holders"] += int(t.waiting.sum())
+        entry = (t.observation * 4 + t.action + torch.arange(n) * ref.n_states * 4)[~t.waiting]
+        events["duplicates"] += entry.numel() - entry.unique().numel()
+    assert all(events[k] > 0 for k in ("captures", "truncations", "holders", "duplicates")), events

@@ -28,7 +28,11 @@ from collections.abc import Callable
 import torch
 
 from dcm_torchrl.benchmark import COMPILED, LEVELS
-from dcm_torchrl.benchmark.references import PythonMovingTarget, TorchMovingTarget
+from dcm_torchrl.benchmark.references import (
+    CarefulMovingTarget,
+    PythonMovingTarget,
+    TorchMovingTarget,
+)
 from dcm_torchrl.benchmark.report import fmt_rate
 from dcm_torchrl.config import ENV_CONFIGS, DCMConfig, TrainConfig
 from dcm_torchrl.envs import make_env
@@ -228,6 +232,16 @@ def bench_raw_torch(B, n, args, device, results) -> None:
         record(results, "raw_torch", "moving_target", level, B, n, m, peak_memory_mb(device))
 
 
+def bench_careful(B, n, args, device, results) -> None:
+    """Reference (c), the careful eager loop: only its ``train`` level (a whole step)."""
+    reset_peak(device)
+    ref = CarefulMovingTarget(B, n, device=device, seed=0)
+    m = measure(
+        lambda i: ref.train_step(), seconds=args.seconds, repeats=args.repeats, device=device
+    )
+    record(results, "careful", "moving_target", "train", B, n, m, peak_memory_mb(device))
+
+
 def bench_python(n, args, results) -> None:
     ref = PythonMovingTarget(n, seed=0)
     rng = random.Random(1)
@@ -259,6 +273,7 @@ def ratios(results: list) -> list[dict]:
         key = (r["env"], r["level"], r["B"], r["n"])
         ref_level = "train" if r["level"] == COMPILED else r["level"]  # same work, fused
         raw = by_key.get(("raw_torch", r["env"], ref_level, r["B"], r["n"]))
+        careful = by_key.get(("careful", r["env"], ref_level, r["B"], r["n"]))
         py = by_key.get(("python", r["env"], ref_level, 1, r["n"]))
         tl = by_key.get(("torchrl", *key))
         out.append(
@@ -267,6 +282,9 @@ def ratios(results: list) -> list[dict]:
                 "level": r["level"],
                 "B": r["B"],
                 "n": r["n"],
+                "vs_careful": (
+                    r["agent_steps_per_s"] / careful["agent_steps_per_s"] if careful else None
+                ),
                 "vs_raw_torch": r["agent_steps_per_s"] / raw["agent_steps_per_s"] if raw else None,
                 "vs_python": r["agent_steps_per_s"] / py["agent_steps_per_s"] if py else None,
                 "vs_torchrl_api": r["agent_steps_per_s"] / tl["agent_steps_per_s"] if tl else None,
@@ -306,6 +324,7 @@ def run_all(args, device: torch.device) -> list[dict]:
     if not args.no_references:
         for B in args.batch:
             for n in args.robots:
+                bench_careful(B, n, args, device, results)
                 bench_raw_torch(B, n, args, device, results)
         for n in args.robots:
             bench_python(n, args, results)

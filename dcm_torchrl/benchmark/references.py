@@ -23,7 +23,7 @@ import random
 
 import torch
 
-__all__ = ["PythonMovingTarget", "TorchMovingTarget"]
+__all__ = ["CarefulMovingTarget", "PythonMovingTarget", "TorchDraws", "TorchMovingTarget"]
 
 
 # ============================================================================ reference (a)
@@ -169,6 +169,255 @@ class TorchMovingTarget:
         action = self.act(obs)
         _, waiting, reward, next_obs, terminated = self.env_step(action, obs)
         self.update(obs, waiting, action, reward, next_obs, terminated)
+
+
+# ============================================================================ reference (c)
+class TorchDraws:
+    """The random quantities of :class:`CarefulMovingTarget`, each drawn once, into the buffers
+    it is given, from one ``torch.Generator``. A test swaps in the package's counter-based
+    streams (same protocol) to hold the reference to the package step by step."""
+
+    def __init__(self, generator: torch.Generator):
+        self.gen = generator
+
+    def action_uniforms(self, out: torch.Tensor) -> None:
+        """``out [B, n]`` float32, uniform in [0, 1): one per robot, for the inverse CDF."""
+        out.uniform_(generator=self.gen)
+
+    def target_moves(self, out: torch.Tensor) -> None:
+        """``out [B]`` int32: the target's move, uniform in {up, down, left, right, stay}."""
+        out.random_(0, 5, generator=self.gen)
+
+    def spawn(self, envs: torch.Tensor, cells: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Start draws of the environments ``envs [k]`` that reset: the target's cell
+        ``[k]`` in ``[0, C)`` and each robot's ``[k, n]`` in ``[0, C - 1)`` (the reference then
+        skips the target's cell)."""
+        k = envs.numel()
+        target = torch.randint(0, cells, (k,), generator=self.gen, dtype=torch.int32)
+        robots = torch.randint(0, cells - 1, (k, n), generator=self.gen, dtype=torch.int32)
+        return target, robots
+
+
+class CarefulMovingTarget:
+    """Reference (c): the moving target and DCM-MultiQ written for speed in plain eager torch.
+
+    The yardstick every ratio of ``docs/performance.md`` is taken against: the same rules and
+    the same update as :class:`TorchMovingTarget` (and so as the package's default
+    ``python train.py``: relative observation, uniform ``f = 1/n``, frozen holders, Boltzmann
+    by one uniform per robot and the inverse CDF), written the way a careful engineer writes a
+    hot loop by hand:
+
+    - **flat int32 state**: each robot is one cell index, the target one cell; moves, bumps,
+      rewards and observations are **lookup tables** (``[C * 4]`` next cell and move reward,
+      ``[C * 5]`` target move, ``[C * C]`` observation index), so a step is one gather each
+      instead of coordinate arithmetic on ``[B, n, 2]``;
+    - **preallocated buffers**, written with ``out=`` and in-place ops: no per-step allocation
+      (on a CPU a fresh large tensor costs page faults);
+    - **one draw per random quantity**: one uniform per robot, one move per target, and start
+      states only for the environments that reset (a host read of ``done.any()``, which is
+      free on a CPU);
+    - no TensorDict, no modules, no metrics, no host sync but that one read.
+
+    ``draws`` supplies the random numbers (:class:`TorchDraws` by default); a test gives it the
+    package's counter-based streams and compares every state, reward, done and Q value.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        n_robots: int,
+        *,
+        grid_size: int = 10,
+        max_steps: int = 500,
+        alpha: float = 0.9,
+        gamma: float = 0.9,
+        temperature: float = 1.0,
+        step_reward: float = -1.0,
+        bump_reward: float = -90.0,
+        grab_reward: float = 180.0,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+        draws=None,
+    ):
+        B, n, G = num_envs, n_robots, grid_size
+        self.B, self.n, self.G, self.max_steps = B, n, G, max_steps
+        self.alpha, self.gamma, self.temperature = alpha, gamma, temperature
+        self.step_reward, self.bump_reward, self.grab_reward = step_reward, bump_reward, grab_reward
+        dev = self.device = torch.device(device)
+        if draws is None:
+            gen = torch.Generator(device=dev)
+            gen.manual_seed(seed)
+            draws = TorchDraws(gen)
+        self.draws = draws
+        C = self.C = G * G
+        self.holding_state = (2 * G - 1) ** 2
+        self.n_states = S = self.holding_state + 1
+        self.n_actions = A = 4
+        i32 = torch.int32
+        # Lookup tables, built once.
+        moves = ((-1, 0), (1, 0), (0, -1), (0, 1), (0, 0))  # up, down, left, right, stay
+        cell = torch.arange(C)
+        row, col = cell // G, cell % G
+        nxt = []
+        for dr, dc in moves:
+            r, c = row + dr, col + dc
+            inside = (r >= 0) & (r < G) & (c >= 0) & (c < G)
+            nxt.append((torch.where(inside, r * G + c, cell), inside))
+        robot_next = torch.stack([x for x, _ in nxt[:A]], -1)  # [C, 4]
+        inside = torch.stack([x for _, x in nxt[:A]], -1)  # [C, 4]
+        reward = torch.where(inside, step_reward, bump_reward).to(torch.float32)  # [C, 4]
+        # Keyed by holding * 4C + cell * 4 + action: a holder's half of each table keeps it in
+        # its cell with reward 0, so holders need no pass of their own.
+        stay = cell[:, None].expand(C, A)
+        self.move_cell = torch.cat((robot_next, stay)).reshape(-1).to(i32).to(dev)  # [2 C 4]
+        self.move_reward = torch.cat((reward, torch.zeros(C, A))).reshape(-1).to(dev)
+        self.target_cell = torch.stack([x for x, _ in nxt], -1).reshape(-1).to(i32).to(dev)
+        offset = (row[:, None] - row[None, :] + G - 1) * (2 * G - 1) + (
+            col[:, None] - col[None, :] + G - 1
+        )
+        # Keyed by holding * C^2 + target * C + cell: a holder's half is the holding state.
+        holds = torch.full((C * C,), self.holding_state)
+        self.obs_table = torch.cat((offset.reshape(-1), holds)).to(i32).to(dev)  # [2 C^2]
+        self.row_base = (torch.arange(n, dtype=i32) * S).to(dev)  # [n] robot i's first row
+        # The tables and their scratch (counts of duplicate entries, kept at zero).
+        self.q = torch.zeros(n * S * A, device=dev)  # flat [n * S * A]
+        self.q2d = self.q.view(n * S, A)
+        self.counts = torch.zeros_like(self.q)
+
+        def buf(*shape, dtype=torch.float32):
+            return torch.empty(shape, dtype=dtype, device=dev)
+
+        # State (double-buffered where a step reads the old value after writing the new one).
+        self.cell, self.cell_next = buf(B, n, dtype=i32), buf(B, n, dtype=i32)
+        self.target, self.target_next = buf(B, dtype=i32), buf(B, dtype=i32)
+        self.holding, self.holding_next = buf(B, n, dtype=torch.bool), buf(B, n, dtype=torch.bool)
+        self.steps = torch.zeros(B, dtype=i32, device=dev)
+        self.obs, self.obs_next = buf(B, n, dtype=i32), buf(B, n, dtype=i32)
+        # Per-step scratch.
+        self.rows, self.key, self.entry = (
+            buf(B, n, dtype=i32),
+            buf(B, n, dtype=i32),
+            buf(B, n, dtype=i32),
+        )
+        self.q_rows, self.cum, self.top = buf(B, n, A), buf(B, n, A), buf(B, n, 1)
+        self.below = buf(B, n, A, dtype=torch.bool)
+        self.u, self.threshold = buf(B, n), buf(B, n)
+        self.action = buf(B, n, dtype=torch.int64)
+        self.reward, self.delta, self.q_taken = buf(B, n), buf(B, n), buf(B, n)
+        self.weight, self.share = buf(B, n), buf(B, n)
+        self.grabbed, self.caught, self.free_robot = (buf(B, n, dtype=torch.bool) for _ in range(3))
+        self.free, self.terminated, self.done = (buf(B, dtype=torch.bool) for _ in range(3))
+        self.t_move, self.t_key = buf(B, dtype=i32), buf(B, dtype=i32)
+        self.o_key = buf(B, n, dtype=i32)
+        self.value, self.mixed, self.not_done = buf(B, n), buf(B, 1), buf(B, 1)
+        self.holding.zero_()
+        self._reset(torch.arange(B, device=dev))
+
+    # ------------------------------------------------------------------ pieces
+    def _observe(self, target, cell, holding, out) -> None:
+        """``out [B, n]``: the target's offset as a state index, the holding state for holders."""
+        torch.add(cell, target.unsqueeze(1), alpha=self.C, out=self.o_key)  # target * C + cell
+        self.o_key.add_(holding, alpha=self.C * self.C)
+        torch.index_select(self.obs_table, 0, self.o_key.view(-1), out=out.view(-1))
+
+    def _reset(self, envs: torch.Tensor) -> None:
+        """Fresh starts for the environments ``envs [k]``: target uniform, robots elsewhere."""
+        target, robots = self.draws.spawn(envs, self.C, self.n)  # [k], [k, n]
+        robots = robots + (robots >= target.unsqueeze(1)).to(robots.dtype)  # skip the target
+        self.cell[envs] = robots.to(self.cell.dtype)
+        self.target[envs] = target.to(self.target.dtype)
+        self.holding[envs] = False
+        self.steps[envs] = 0
+        self._observe(self.target, self.cell, self.holding, self.obs)  # [B, n]
+
+    def _act(self) -> torch.Tensor:
+        """Boltzmann actions ``[B, n]``: the inverse CDF of ``softmax(Q(s, .) / T)``, from the
+        weights ``exp(Q/T - max Q/T)`` (not normalised: the uniform is scaled by their total)."""
+        B, n, A = self.B, self.n, self.n_actions
+        torch.add(self.row_base, self.obs, out=self.rows)  # [B, n] row of (robot, state)
+        torch.index_select(self.q2d, 0, self.rows.view(-1), out=self.q_rows.view(B * n, A))
+        if self.temperature != 1.0:
+            self.q_rows.div_(self.temperature)
+        torch.amax(self.q_rows, -1, keepdim=True, out=self.top)  # [B, n, 1]
+        torch.sub(self.q_rows, self.top, out=self.q_rows)
+        torch.exp(self.q_rows, out=self.cum)  # [B, n, A] unnormalised weights (max 1)
+        torch.cumsum(self.cum, -1, out=self.cum)
+        self.draws.action_uniforms(self.u)  # [B, n]
+        torch.mul(self.u, self.cum[..., -1], out=self.threshold)
+        torch.le(self.cum, self.threshold.unsqueeze(-1), out=self.below)
+        torch.sum(self.below, -1, out=self.action)
+        return self.action.clamp_max_(A - 1)  # [B, n]
+
+    def train_step(self) -> None:
+        """One joint step of every environment, its DCM update and the partial reset."""
+        action = self._act()
+        cell, target, holding = self.cell, self.target, self.holding
+        new_cell, new_target, new_holding = self.cell_next, self.target_next, self.holding_next
+
+        # 1. searching robots move (blocked moves stay and bump); holders stay, earn 0.
+        torch.add(action, cell, alpha=4, out=self.key)
+        self.key.add_(holding, alpha=4 * self.C)
+        flat_key = self.key.view(-1)
+        torch.index_select(self.move_cell, 0, flat_key, out=new_cell.view(-1))
+        torch.index_select(self.move_reward, 0, flat_key, out=self.reward.view(-1))
+        # 2. grabs by a move.
+        torch.logical_not(holding, out=self.free_robot)
+        torch.eq(new_cell, target.unsqueeze(1), out=self.grabbed)
+        self.grabbed.logical_and_(self.free_robot)
+        torch.logical_or(holding, self.grabbed, out=new_holding)
+        # 3. an unheld target moves; robots on its new cell grab it.
+        torch.any(new_holding, -1, out=self.free)
+        self.free.logical_not_()
+        self.draws.target_moves(self.t_move)  # [B]
+        torch.mul(target, 5, out=self.t_key)
+        self.t_key.add_(self.t_move)
+        torch.index_select(self.target_cell, 0, self.t_key, out=new_target)
+        torch.where(self.free, new_target, target, out=new_target)
+        torch.eq(new_cell, new_target.unsqueeze(1), out=self.caught)
+        self.caught.logical_and_(new_holding.logical_not())
+        self.grabbed.logical_or_(self.caught)
+        new_holding.logical_or_(self.caught)
+        self.reward.add_(self.grabbed, alpha=self.grab_reward)
+        # 4. capture when everybody holds; truncation after max_steps.
+        torch.all(new_holding, -1, out=self.terminated)
+        self.steps.add_(1)
+        torch.ge(self.steps, self.max_steps, out=self.done)
+        self.done.logical_or_(self.terminated)
+        self._observe(new_target, new_cell, new_holding, self.obs_next)
+
+        # DCM: y_i = R_i + gamma (1 - terminated) sum_j V_j / n; each entry moves by alpha
+        # times the mean TD error of the samples that hit it; holders are frozen.
+        n, A = self.n, self.n_actions
+        torch.add(self.row_base, self.obs_next, out=self.rows)
+        torch.index_select(self.q2d, 0, self.rows.view(-1), out=self.q_rows.view(-1, A))
+        torch.amax(self.q_rows, -1, out=self.value)  # [B, n] V_j(s'_j)
+        torch.sum(self.value, -1, keepdim=True, out=self.mixed)
+        self.mixed.mul_(1.0 / n)  # [B, 1] the uniform f's mix
+        torch.logical_not(self.terminated.unsqueeze(1), out=self.below[:, :1, 0])
+        self.not_done.copy_(self.below[:, :1, 0]).mul_(self.gamma)
+        self.mixed.mul_(self.not_done)
+        torch.add(self.row_base, self.obs, out=self.entry)
+        self.entry.mul_(A).add_(action)
+        flat_entry = self.entry.view(-1)
+        torch.index_select(self.q, 0, flat_entry, out=self.q_taken.view(-1))
+        delta = torch.add(self.reward, self.mixed, out=self.delta)  # [B, n] y_i
+        delta.sub_(self.q_taken)  # TD error
+        torch.logical_not(holding, out=self.free_robot)
+        self.weight.copy_(self.free_robot)
+        self.counts.index_add_(0, flat_entry, self.weight.view(-1))
+        torch.index_select(self.counts, 0, flat_entry, out=self.share.view(-1))
+        torch.div(self.weight, self.share.clamp_min_(1.0), out=self.share)
+        self.counts.zero_()
+        delta.mul_(self.alpha).mul_(self.share)
+        self.q.index_add_(0, flat_entry, delta.view(-1))
+
+        # Next state, then the partial reset of the finished environments.
+        self.cell, self.cell_next = new_cell, cell
+        self.target, self.target_next = new_target, target
+        self.holding, self.holding_next = new_holding, holding
+        self.obs, self.obs_next = self.obs_next, self.obs
+        if bool(self.done.any()):  # a host read, free on a CPU
+            self._reset(self.done.nonzero().squeeze(1))
 
 
 # ============================================================================ reference (b)

@@ -130,6 +130,44 @@ def format_report(data: dict) -> str:
             "",
         ]
 
+    careful_rows = []
+    for r in pkg:
+        if r["env"] != "moving_target":
+            continue
+        B, n = r["B"], r["n"]
+        ref = get.get(("careful", "moving_target", "train", B, n))
+        if ref is None:
+            continue
+        careful_rows.append(
+            [
+                str(B),
+                str(n),
+                fmt_rate(ref["agent_steps_per_s"]),
+                *(
+                    fmt_ratio(rat.get(("moving_target", lv, B, n), {}).get("vs_careful"))
+                    for lv in ("train", COMPILED)
+                    if lv in levels
+                ),
+            ]
+        )
+    if careful_rows:
+        shown = [lv for lv in ("train", COMPILED) if lv in levels]
+        out += [
+            "### Against the careful reference (c), eager torch written for speed (moving target)",
+            "",
+            "The yardstick of docs/performance.md: the same rules and update with flat int32 state,"
+            " lookup tables, preallocated buffers and one draw per random quantity (equal to the"
+            " package step by step, tests/test_bench.py). Package `train` (and `compiled`) "
+            "throughput / its throughput at the same B and n (> 1: the package is faster).",
+            "",
+            _table(
+                ["B", "n", "careful agent-steps/s", *shown],
+                careful_rows,
+                "rrr" + "r" * len(shown),
+            ),
+            "",
+        ]
+
     raw_rows = []
     for r in pkg:
         if r["env"] != "moving_target":

@@ -69,13 +69,17 @@ def boltzmann_sample(
 ) -> torch.Tensor:
     """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim.
 
-    The softmax subtracts the maximum before exponentiating, so Q values in the hundreds
-    (``exp(180)`` overflows float32) are fine. ``temperature`` may be ``[K]`` (one per row).
+    The weights are ``exp(Q/T - max Q/T)``: the maximum is subtracted before exponentiating, so
+    Q values in the hundreds (``exp(180)`` overflows float32) are fine, and they are not
+    normalised, because the inverse CDF (:func:`_pick`) scales the uniform by their total
+    anyway. (ATen's softmax over a last dim of 4 actions is several times slower than these
+    three element-wise passes.) ``temperature`` may be ``[K]`` (one per row).
     """
     rows = _rows(q)
-    p = torch.softmax(rows / _per_row(temperature, rows), -1)  # [*B, A]
+    z = rows / _per_row(temperature, rows)  # [*B, A]
+    weights = torch.exp(z - z.amax(-1, keepdim=True))  # [*B, A] in (0, 1], the max at 1
     u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
-    return _pick(p, u).view(q.shape[:-1])
+    return _pick(weights, u).view(q.shape[:-1])
 
 
 def greedy_random_ties(q: torch.Tensor, generator: Random, stream: int = 0) -> torch.Tensor:
