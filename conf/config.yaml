@@ -31,6 +31,7 @@ eval_sample: true
 eval_render: false
 progress: true
 exists: overwrite
+grid: {}                                    # grid.algo.alpha=[0.1,0.5]: a sweep as one batched run
 
 # Run layout: runs/<env config>/robots_<n>/<algo>/[<other overrides>/]seed_<k>/, so that
 # `tensorboard --logdir runs` overlays runs and variants (e.g. algo.waiting=learn) never collide.

@@ -70,16 +70,31 @@ def _table(env: MultiRobotGridEnv, init: float = 0.0, dtype: torch.dtype | None 
     return table.to(env.device)
 
 
+def exploration_schedule(cfg: TabularQConfig) -> Schedule:
+    """The exploration value of a config along training: the temperature (annealed
+    geometrically) or epsilon (linearly), constant without a final value."""
+    if cfg.exploration == "boltzmann":
+        return Schedule(cfg.temperature, cfg.temperature_final, cfg.anneal_steps, "geometric")
+    return Schedule(cfg.epsilon, cfg.epsilon_final, cfg.anneal_steps, "linear")
+
+
 def make_policy(
     cfg: TabularQConfig, seed: int | list[int], device
 ) -> BoltzmannPolicy | EpsilonGreedyPolicy:
     """The exploration policy of a config: Boltzmann or epsilon-greedy, constant or annealed."""
     seeds = _seeds(seed)
-    if cfg.exploration == "boltzmann":
-        schedule = Schedule(cfg.temperature, cfg.temperature_final, cfg.anneal_steps, "geometric")
-        return BoltzmannPolicy(cfg.temperature, schedule=schedule, seeds=seeds, device=device)
-    schedule = Schedule(cfg.epsilon, cfg.epsilon_final, cfg.anneal_steps, "linear")
-    return EpsilonGreedyPolicy(cfg.epsilon, schedule=schedule, seeds=seeds, device=device)
+    schedule = exploration_schedule(cfg)
+    policy = BoltzmannPolicy if cfg.exploration == "boltzmann" else EpsilonGreedyPolicy
+    return policy(schedule.start, schedule=schedule, seeds=seeds, device=device)
+
+
+def step_size_schedule(cfg: TabularQConfig, alpha: float) -> Schedule | None:
+    """The decay of an entry's step size ``alpha`` (the config's, or VDN's ``alpha / n``) to
+    ``alpha_final`` (scaled alike), or None for a constant one."""
+    if cfg.alpha_final is None or cfg.alpha_anneal_steps <= 0:
+        return None
+    final = cfg.alpha_final * alpha / cfg.alpha  # the same decay for VDN's alpha / n
+    return Schedule(alpha, final, cfg.alpha_anneal_steps, "geometric", cfg.alpha_anneal_start)
 
 
 def make_learner(
@@ -125,12 +140,7 @@ def make_learner(
     q_table = _table(env, init=cfg.init_q, dtype=dtype)
     loss = loss_class(q_table, *loss_args, **options)
     alpha = cfg.alpha if alpha is None else alpha
-    schedule = None
-    if cfg.alpha_final is not None and cfg.alpha_anneal_steps > 0:
-        final = cfg.alpha_final * alpha / cfg.alpha  # the same decay for VDN's alpha / n
-        schedule = Schedule(
-            alpha, final, cfg.alpha_anneal_steps, "geometric", cfg.alpha_anneal_start
-        )
+    schedule = step_size_schedule(cfg, alpha)
     update = TabularQUpdate(
         loss, alpha=alpha, beta=cfg.beta, duplicates=env.envs_per_run > 1, schedule=schedule
     )
@@ -219,8 +229,15 @@ def build_iql(cfg: IQLConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) 
 
 
 def build_vdn(cfg: VDNConfig, env: MultiRobotGridEnv, seed, dtype=None, q=None) -> Learner:
-    alpha = vdn_entry_rate(cfg.alpha, env.n_robots, cfg.step)
+    alpha = entry_rate(cfg, env.n_robots)
     return make_learner(cfg, env, seed, VDNLoss, alpha=alpha, dtype=dtype, q=q)
+
+
+def entry_rate(cfg: TabularQConfig, n: int) -> float:
+    """The step size of one robot's table entry: ``alpha``, or VDN's (:func:`vdn_entry_rate`)."""
+    if isinstance(cfg, VDNConfig):
+        return vdn_entry_rate(cfg.alpha, n, cfg.step)
+    return cfg.alpha
 
 
 def reference_table(env: MultiRobotGridEnv) -> QTable:

@@ -87,7 +87,9 @@ def register_configs() -> None:
     OmegaConf.register_new_resolver("dcm_run_leaf", run_leaf, replace=True)
     OmegaConf.register_new_resolver("dcm_resume_or", resume_or, replace=True)
     cs = ConfigStore.instance()
-    cs.store(name="train_schema", node=TrainConfig)
+    train = OmegaConf.structured(TrainConfig)
+    OmegaConf.set_struct(train.grid, False)  # grid.<any key>=[...]: checked by dcm_torchrl.grid
+    cs.store(name="train_schema", node=train)
     cs.store(name="analyze_schema", node=AnalyzeConfig)
     for name, node in ENV_CONFIGS.items():
         cs.store(group="env", name=f"{name}_schema", node=node)

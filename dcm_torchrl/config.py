@@ -270,6 +270,9 @@ class TrainConfig:
     checkpoint_interval: int = 10_000
     checkpoint_keep: int = 2  # how many of the latest checkpoints a run directory keeps
     resume: str | None = None  # a run directory: continue its run from its latest checkpoint
+    # A sweep as one batched run: grid.algo.alpha=[0.1,0.5] ... trains every point x runs seeds
+    # in one batch, each (point, seed) in its own run directory (dcm_torchrl.grid, GRID_KEYS).
+    grid: dict[str, Any] = dataclasses.field(default_factory=dict)
     # A record, written by the composition (dcm_torchrl.compose.record_presets; a value given is
     # replaced) and read by nothing: the files of the env's task family that conf/config.yaml
     # applied, e.g. [env_defaults/box_pushing, preset/box_pushing_dcm]; [] when none did.
@@ -279,6 +282,18 @@ class TrainConfig:
     def run_seeds(self) -> list[int]:
         """The seed of each independent run: ``seed, seed + 1, ...``."""
         return run_seeds(self.seed, self.runs)
+
+    @property
+    def points(self) -> list[dict[str, Any]]:
+        """The grid points (``{"algo.alpha": 0.1, ...}`` each), ``[{}]`` without a grid."""
+        from dcm_torchrl.grid import flat_grid, grid_points
+
+        return grid_points(flat_grid(self.grid))
+
+    @property
+    def total_runs(self) -> int:
+        """The independent runs of the batch: ``runs`` seeds for each grid point."""
+        return self.runs * len(self.points)
 
     def __post_init__(self):
         for key in ("robots", "num_envs", "runs", "total_steps", "log_interval"):
@@ -305,6 +320,8 @@ class TrainConfig:
             if self.env.encoding is None:  # what the Q function takes
                 self.env = dataclasses.replace(self.env, encoding=type(self.q).ENCODINGS[0])
             check_encoding(self.env.encoding, self.q)
+        if self.grid:
+            self._check_grid()
         if isinstance(self.q, NeuralQConfig):  # what a network learner does not do (yet)
             _check(
                 not self.compile,
@@ -320,6 +337,23 @@ class TrainConfig:
                 f"algo.beta={beta} (hysteresis) is a tabular step size; "
                 f"q={self.q.name} learns with q.lr",
             )
+
+    def _check_grid(self) -> None:
+        """A grid's keys may vary, its points are valid configs, and the run can hold them."""
+        from dcm_torchrl.grid import check_grid, grid_points, point_algo
+
+        flat = check_grid(self.grid, self.algo)
+        for point in grid_points(flat):
+            point_algo(self.algo, point)  # each point validated by the algorithm's dataclass
+        _check(
+            self.log_runs == "separate",
+            "log_runs=aggregate is not allowed with grid.*: each grid point and seed logs as "
+            "its own run (compare.py aggregates them)",
+        )
+        _check(
+            isinstance(self.q, TableQConfig),
+            f"grid.* varies the tabular step's numbers; q={self.q.name} learns with Adam",
+        )
 
 
 @dataclass

@@ -70,11 +70,12 @@ class GreedyEvaluator:
     Args:
         env: the evaluation env (its own instance; see :meth:`MultiRobotGridEnv.adopt_layout`).
         seed: seeds the action streams (run ``r`` of a multi-run env: ``seed + r``).
+        seeds: instead, one seed per run (a grid's runs repeat the seeds of each point).
     """
 
-    def __init__(self, env: MultiRobotGridEnv, seed: int):
+    def __init__(self, env: MultiRobotGridEnv, seed: int = 0, seeds: list[int] | None = None):
         self.env = env
-        seeds = run_seeds(seed, env.n_runs)
+        seeds = run_seeds(seed, env.n_runs) if seeds is None else list(seeds)
         self.rng = CounterRNG(env_keys(seeds, env.envs_per_run, device=env.device))
         self._env_clock = env.rng.counter  # where every evaluation starts
 

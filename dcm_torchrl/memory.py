@@ -137,7 +137,7 @@ def format_bytes(size: int) -> str:
 # ---------------------------------------------------------------------------- the parts
 def _parts(cfg: TrainConfig) -> list[Part]:
     env_class = ENVS[cfg.env.name]
-    R, n, A = cfg.runs, cfg.robots, env_class.n_actions
+    R, n, A = cfg.total_runs, cfg.robots, env_class.n_actions  # runs x grid points
     S = env_class.count_states(cfg.env)
     states = f"{S:,} states ({_states_source(cfg.env)})"
     dtype = torch.get_default_dtype()  # of tables, features, rewards and networks

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import shlex
 import sys
 import time
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from dcm_torchrl.compose import CONFIG_DIR, register_configs  # CONFIG_DIR: re-exported here
 
@@ -76,10 +77,52 @@ def run(cfg: DictConfig) -> dict:
             "env_label": hydra_cfg.runtime.choices.get("env"),
             "record": hydra_record(cfg, hydra_cfg),
         }
+        if config.grid:  # each point logs as the job of its own command line would
+            arguments.update(grid_arguments(cfg, hydra_cfg, config.points), record=None)
     try:
         return trainer.train(**arguments)
     finally:
         report_end(trainer)
+        if config.grid:  # Hydra made the batch's own directory; the points are elsewhere
+            _remove_if_empty(Path(hydra_cfg.runtime.output_dir))
+
+
+def grid_arguments(cfg: DictConfig, hydra_cfg, points: list[dict]) -> dict:
+    """A grid's ``point_variants`` and ``point_records``: for each point, Hydra's override
+    dirname and ``.hydra/`` files of the job ``python train.py <its command line>`` (the
+    overrides without ``grid.``, with the point's values)."""
+    from dcm_torchrl.grid import override_dirname, point_overrides
+
+    overrides = list(hydra_cfg.overrides.task)
+    naming = hydra_cfg.job.config.override_dirname
+    variants, records = [], []
+    for point in points:
+        line = point_overrides(overrides, point)
+        variant = override_dirname(line, list(naming.exclude_keys), naming.item_sep, naming.kv_sep)
+        point_cfg = copy.deepcopy(cfg)
+        with open_dict(point_cfg):
+            for key, value in point.items():
+                OmegaConf.update(point_cfg, key, value)
+            point_cfg.grid = {}
+        point_hydra = OmegaConf.create(OmegaConf.to_container(hydra_cfg))
+        point_hydra.overrides.task = line
+        point_hydra.job.override_dirname = variant
+        variants.append(variant)
+        records.append(hydra_record(point_cfg, point_hydra, line))
+    return {"point_variants": variants, "point_records": records}
+
+
+def _remove_if_empty(path: Path) -> None:
+    """Removes the directory Hydra made for a grid job (and its variant's, once empty), if
+    nothing but Hydra's empty job log is in it: nothing of a run is ever removed."""
+    log = path / f"{HydraConfig.get().job.name}.log"
+    try:
+        if log.is_file() and log.stat().st_size == 0:
+            log.unlink()
+        path.rmdir()  # fails unless empty
+        path.parent.rmdir()
+    except OSError:
+        pass
 
 
 def report_end(trainer) -> None:
@@ -119,10 +162,11 @@ def resumed_trainer(config, overrides: list[str]):
     return trainer
 
 
-def hydra_record(cfg: DictConfig, hydra_cfg) -> dict[str, str]:
+def hydra_record(cfg: DictConfig, hydra_cfg, overrides: list[str] | None = None) -> dict[str, str]:
     """The ``.hydra/`` files Hydra itself would write (its ``output_subdir`` is null in
     conf/config.yaml): the composed config, Hydra's config and the overrides, unresolved."""
-    overrides = OmegaConf.create(list(hydra_cfg.overrides.task))
+    line = list(hydra_cfg.overrides.task) if overrides is None else overrides
+    overrides = OmegaConf.create(line)
     return {
         ".hydra/config.yaml": OmegaConf.to_yaml(cfg),
         ".hydra/hydra.yaml": OmegaConf.to_yaml(OmegaConf.create({"hydra": hydra_cfg})),

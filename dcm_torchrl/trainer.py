@@ -41,6 +41,13 @@ from dcm_torchrl.compiled import compile_step
 from dcm_torchrl.config import TrainConfig
 from dcm_torchrl.envs import make_env
 from dcm_torchrl.evaluation import EpisodeImages, GreedyEvaluator
+from dcm_torchrl.grid import (
+    apply_grid,
+    default_point_variants,
+    flat_grid,
+    grid_dirs,
+    point_algo,
+)
 from dcm_torchrl.io import write_text
 from dcm_torchrl.logging import ScalarWriter, final_metrics, run_hparams
 from dcm_torchrl.memory import check_fits
@@ -81,8 +88,12 @@ class Trainer:
         check_fits(cfg)  # before anything is allocated: a size error names the sizes
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
-        self.n_runs = R = cfg.runs
-        self.run_seeds = cfg.run_seeds
+        # A grid (grid.*): `runs` seeds of each point, point-major; else one point, cfg's own.
+        self.points = cfg.points
+        self.point_algos = [point_algo(cfg.algo, p) for p in self.points]
+        self.n_runs = R = cfg.total_runs
+        self.run_seeds = cfg.run_seeds * len(self.points)
+        self.run_algos = [a for a in self.point_algos for _ in range(cfg.runs)]  # [R]
         self.diverged_at: list[int | None] = [None] * R
         self.env = make_env(
             cfg.env,
@@ -92,9 +103,16 @@ class Trainer:
             seed=cfg.seed,
             n_runs=R,
         )
+        if cfg.grid:
+            self.env.set_run_seeds(self.run_seeds)  # each point's runs: seed, seed + 1, ...
         self.learner = build_learner(
-            cfg.algo, self.env, seed=[s + POLICY_SEED_OFFSET for s in self.run_seeds], q=cfg.q
+            self.point_algos[0],
+            self.env,
+            seed=[s + POLICY_SEED_OFFSET for s in self.run_seeds],
+            q=cfg.q,
         )
+        if cfg.grid:
+            apply_grid(self.learner, self.run_algos, self.env, set(flat_grid(cfg.grid)))
         self.metrics = TrainingMetrics(
             cfg.num_envs * R,
             cfg.robots,
@@ -117,9 +135,13 @@ class Trainer:
                 seed=cfg.seed + EVAL_SEED_OFFSET,
                 n_runs=R,
             )
+            if cfg.grid:
+                eval_env.set_run_seeds([s + EVAL_SEED_OFFSET for s in self.run_seeds])
             eval_env.reset()
             eval_env.adopt_layout(self.env)
-            self.evaluator = GreedyEvaluator(eval_env, seed=cfg.seed + EVAL_SEED_OFFSET)
+            self.evaluator = GreedyEvaluator(
+                eval_env, seeds=[s + EVAL_SEED_OFFSET for s in self.run_seeds]
+            )
         # eval_render: a picture of an evaluated episode at every evaluation (checks for Pillow)
         self.episode_images = EpisodeImages(self.evaluator) if cfg.eval_render else None
         self._reference_eval: list[dict[str, float]] | None = None
@@ -177,6 +199,8 @@ class Trainer:
         variant: str = "",
         env_label: str | None = None,
         record: dict[str, str] | None = None,
+        point_variants: list[str] | None = None,
+        point_records: list[dict[str, str]] | None = None,
     ) -> dict:
         """Runs the joint steps up to ``total_steps``, logging to ``run_dir`` (nothing is
         written if None, unless the trainer was loaded from a checkpoint: then its run's).
@@ -188,19 +212,39 @@ class Trainer:
         launched (train.py's ``.hydra/``), written once the directory is this run's. A resumed
         run keeps its variant, label and record.
 
+        A grid (``grid.*``) logs each (point, seed) as the run it would be alone: ``point_variants``
+        name each point's variant (train.py: Hydra's override dirname of the point's command
+        line; default :func:`~dcm_torchrl.grid.default_point_variants`) and ``point_records``
+        its ``.hydra/`` files, written in its first seed's directory.
+
         Returns the summary of run 0 (``runs=1``, or ``log_runs=separate``) or of the aggregate;
         :attr:`summaries` holds every summary written.
         """
+        saved_dirs = None
         if self._resumed is not None:
             variant, env_label = self._resumed["variant"], self._resumed["env_label"]
             run_dir = self._resumed["run_dir"] if run_dir is None else run_dir
-            record = None
+            point_variants = self._resumed.get("point_variants")
+            saved_dirs = self._resumed.get("run_dirs")
+            record = point_records = None
         self.variant, self.env_label = variant, env_label or self.cfg.env.name
         cfg = self.cfg
         run_dir = Path(run_dir) if run_dir is not None else None
         separate = cfg.log_runs == "separate" or self.n_runs == 1
-        dirs = (run_dirs(run_dir, cfg) if separate else [run_dir]) if run_dir is not None else []
+        self.point_variants = [variant]
+        if cfg.grid:
+            self.point_variants = point_variants or default_point_variants(variant, self.points)
+        self.run_variants = [pv for pv in self.point_variants for _ in range(cfg.runs)]
+        if run_dir is None:
+            dirs = []
+        elif saved_dirs:  # a resumed grid: where it started
+            dirs = [Path(d) for d in saved_dirs]
+        elif cfg.grid:
+            dirs = grid_dirs(run_dir, variant, self.point_variants, cfg.run_seeds)
+        else:
+            dirs = run_dirs(run_dir, cfg) if separate else [run_dir]
         self.summaries, self.dirs = [], dirs  # the summaries are set once the files are written
+        self._point_records = point_records
         with contextlib.ExitStack() as held, stop_on_signals() as latch:
             for d in dirs:  # a second training into the same directory is refused
                 held.enter_context(locked_run_dir(d))
@@ -243,6 +287,9 @@ class Trainer:
             writers.append(writer)
         for name, text in (record or {}).items():
             write_text(Path(run_dir) / name, text)
+        for p, point_record in enumerate(self._point_records or []):  # a grid's points
+            for name, text in point_record.items():
+                write_text(dirs[p * self.cfg.runs] / name, text)
         return writers
 
     def _train(self, dirs, separate: bool, latch, run_dir, record) -> RunStopped | None:
@@ -400,6 +447,8 @@ class Trainer:
                 "variant": getattr(self, "variant", ""),
                 "env_label": getattr(self, "env_label", None),
                 "run_dir": None if run_dir is None else str(run_dir),
+                "point_variants": getattr(self, "point_variants", None),
+                "run_dirs": [str(d) for d in getattr(self, "dirs", [])],
             },
             "learner": self.learner.training_state(),
             "metrics": self.metrics.state_dict(),
@@ -555,6 +604,8 @@ class Trainer:
         cfg = asdict(self.cfg)
         if run is not None and self.n_runs > 1:
             cfg.update(seed=self.run_seeds[run], runs=1)
+        if run is not None and self.cfg.grid:  # a grid point's run, as if trained alone
+            cfg.update(algo=asdict(self.run_algos[run]), grid={})
         return cfg
 
     def _summary(self, wall_time: float, interrupted: bool, variant: str, run: int = 0) -> dict:
@@ -562,7 +613,7 @@ class Trainer:
         return run_summary(
             env_label=self.env_label,
             algo=cfg.algo.name,
-            variant=variant,
+            variant=self.run_variants[run] if cfg.grid else variant,
             robots=cfg.robots,
             seed=self.run_seeds[run],
             num_envs=cfg.num_envs,

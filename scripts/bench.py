@@ -4,6 +4,7 @@
     python scripts/bench.py --quick               # ~30 s smoke run
     python scripts/bench.py --device cuda --batch 1024,16384,65536
     python scripts/bench.py --neural-only          # the neural step (q=mlp) at B = 1024, n = 8
+    python scripts/bench.py --sweep-only           # a 90-run grid as one process vs 90 processes
 
 An *agent-step* is one robot in one environment advancing one step, so a joint step of ``B``
 environments with ``n`` robots is ``B * n`` agent-steps. Three levels of the package are timed,
@@ -20,6 +21,11 @@ With ``--neural`` (or ``--neural-only``) the **neural training step** is timed t
 ``learning_starts``, so every step takes its Adam steps) at ``--neural-batch`` x
 ``--neural-robots`` (default B = 1024, n = 8) for each observation of ``--neural-obs``, with a
 breakdown of where its time goes (a timer around each real call of the step).
+
+With ``--sweep`` (or ``--sweep-only``) the **sweep case** is timed too: a 3 alpha x 3
+correlation x 10 seed grid (``grid.*``) as one ``train.py`` process, against the same 90 runs as
+one process each (``--sweep-sample`` of them measured, extrapolated); see
+:mod:`dcm_torchrl.benchmark.sweep`.
 
 Two ways to batch are timed: the **shared** learner (``B`` environments feed one set of
 tables) and, with ``--runs``, **independent runs** (``runs=B``, one environment and one
@@ -54,6 +60,7 @@ import torch
 from dcm_torchrl.benchmark.harness import ratios, run_all, torchrl_robots
 from dcm_torchrl.benchmark.neural import NEURAL_ENV_OPTIONS
 from dcm_torchrl.benchmark.report import format_report, machine_info
+from dcm_torchrl.benchmark.sweep import bench_sweep
 from dcm_torchrl.config import ENV_CONFIGS
 from dcm_torchrl.io import write_json, write_text
 
@@ -121,6 +128,18 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="time only the neural training step (no tabular grid, no references)",
     )
+    parser.add_argument(
+        "--sweep",
+        action="store_true",
+        help="also time a 3 x 3 x 10-seed grid as one batched train.py against 90 processes",
+    )
+    parser.add_argument(
+        "--sweep-only", action="store_true", help="time only the sweep case (no grid of B, n)"
+    )
+    parser.add_argument("--sweep-steps", type=int, default=100_000, help="steps of each run")
+    parser.add_argument(
+        "--sweep-sample", type=int, default=2, help="sequential jobs measured (extrapolated)"
+    )
     parser.add_argument("--neural-batch", default=None, help="B of the neural step (1024)")
     parser.add_argument("--neural-robots", default=None, help="n of the neural step (8)")
     parser.add_argument(
@@ -140,9 +159,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         if o not in NEURAL_ENV_OPTIONS:
             parser.error(f"unknown --neural-obs {o!r}; choose from {list(NEURAL_ENV_OPTIONS)}")
     args.neural = args.neural or args.neural_only
-    args.tabular = not args.neural_only
-    if args.neural_only:
+    args.sweep = args.sweep or args.sweep_only
+    args.tabular = not (args.neural_only or args.sweep_only)
+    if args.neural_only or args.sweep_only:
         args.no_references = True
+    if args.sweep and (args.sweep_steps < 1 or args.sweep_sample < 1):
+        parser.error("--sweep-steps and --sweep-sample must be >= 1")
     args.envs = [e for e in args.envs.split(",") if e]
     for e in args.envs:
         if e not in ENV_CONFIGS:
@@ -172,7 +194,10 @@ def main(argv=None) -> int:
         flush=True,
     )
     start = time.perf_counter()
-    results = run_all(args, device)
+    results = run_all(args, device) if args.tabular or args.neural else []
+    sweep = (
+        bench_sweep(args.sweep_steps, args.sweep_sample, args.out / "sweep") if args.sweep else None
+    )
     machine["load_avg_end"] = list(os.getloadavg())
     data = {
         "machine": machine,
@@ -192,10 +217,14 @@ def main(argv=None) -> int:
             "neural_obs": args.neural_obs,
             "neural_batch": args.neural_batch,
             "neural_robots": args.neural_robots,
+            "sweep": args.sweep,
+            "sweep_steps": args.sweep_steps,
+            "sweep_sample": args.sweep_sample,
             "device": str(device),
             "argv": sys.argv[1:] if argv is None else list(argv),
         },
         "results": results,
+        "sweep": sweep,
         "ratios": [],
         "wall_s": time.perf_counter() - start,
     }

@@ -2,9 +2,9 @@
 
 The eager step is the reference. Each case compiles once (tens of seconds on a small CPU), so
 there are two: the shared learner with duplicate entries (the custom scatter op) on the moving
-target, and independent runs of one environment each (run offsets, the in-graph store) on box
-pushing with an annealed epsilon, which also checks that a changing exploration value does not
-recompile.
+target, and a grid (``grid.*``) of independent runs of one environment each (run offsets, the
+in-graph store, per-run epsilons and hysteresis rates) on box pushing with an annealed epsilon,
+which also checks that changing exploration values do not recompile.
 """
 
 from __future__ import annotations
@@ -28,9 +28,11 @@ from dcm_torchrl.trainer import Trainer
             "runs=3",
             "algo=hysteretic",
             "algo.exploration=epsilon_greedy",
-            "algo.epsilon=1.0",
             "algo.epsilon_final=0.05",
             "algo.anneal_steps=40",
+            # a grid: per-run epsilons and hysteresis rates, 2 x 2 points x 3 seeds
+            "grid.algo.epsilon=[1.0,0.5]",
+            "grid.algo.beta=[0.1,0.5]",
         ],
     ],
 )

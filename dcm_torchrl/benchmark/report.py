@@ -327,6 +327,10 @@ def format_report(data: dict) -> str:
             "",
         ]
     out += _neural_tables(res)
+    if data.get("sweep"):
+        from dcm_torchrl.benchmark.sweep import sweep_table
+
+        out += sweep_table(data["sweep"])
     return "\n".join(out)
 
 

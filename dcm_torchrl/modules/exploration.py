@@ -58,9 +58,10 @@ def _rows(q: torch.Tensor) -> torch.Tensor:
 
 
 def _per_row(x, q: torch.Tensor):
-    """A scalar, or a ``[K]`` per-row (per-environment) value broadcast to ``q [K, ..., A]``."""
+    """A scalar, or a ``[K]`` per-row (per-environment) value broadcast to ``q [K, ..., A]``
+    in ``q``'s dtype (so that a float32 ``q`` meets a float32 value, as it meets a scalar)."""
     if isinstance(x, torch.Tensor) and x.ndim == 1:
-        return x.view(-1, *([1] * (q.ndim - 1)))
+        return x.view(-1, *([1] * (q.ndim - 1))).to(q.dtype)
     return x
 
 
@@ -142,8 +143,12 @@ def epsilon_greedy_sample(
     rows = _rows(q)
     u = _uniform(rows.shape[:-1], generator, q.device, stream=1)  # [*B]
     A = rows.shape[-1]
-    if isinstance(epsilon, torch.Tensor):
-        eps = _per_row(epsilon, u)
+    if isinstance(epsilon, torch.Tensor) and epsilon.ndim == 1:  # [K] float64, one per row
+        eps = epsilon.view(-1, *([1] * (u.ndim - 1)))
+        # A / eps in float64, then both in u's dtype: what a scalar epsilon gives, row by row
+        scale, eps = (A / eps.clamp_min(1e-30)).to(u.dtype), eps.to(u.dtype)
+    elif isinstance(epsilon, torch.Tensor):
+        eps = epsilon
         scale = A / eps.clamp_min(1e-30)
     else:
         eps, scale = float(epsilon), A / max(float(epsilon), 1e-30)
@@ -187,6 +192,32 @@ class Schedule:
         if self.kind == "linear":
             return self.start + frac * (self.end - self.start)
         return self.start * (self.end / self.start) ** frac
+
+
+class RunValues:
+    """The exploration value of each independent run (a grid's points, :mod:`dcm_torchrl.grid`):
+    a ``[R]`` float64 device tensor, set from the host along each run's schedule, expanded to
+    the rows of a batch (``R`` blocks of environments, run-major) when a policy samples."""
+
+    def __init__(self, values: list[float], schedules: list, device):
+        self.schedules = list(schedules)
+        self.tensor = torch.zeros(len(values), dtype=torch.float64, device=device)  # [R]
+        self.host: list[float] | None = None
+        self.set([float(v) if s is None else s(0) for v, s in zip(values, schedules, strict=True)])
+
+    def set(self, values: list[float]) -> None:
+        if values != self.host:
+            self.host = list(values)
+            self.tensor.copy_(torch.tensor(self.host, dtype=torch.float64))
+
+    def set_step(self, step: int) -> None:
+        self.set(
+            [v if s is None else s(step) for v, s in zip(self.host, self.schedules, strict=True)]
+        )
+
+    def rows(self, K: int) -> torch.Tensor:
+        """``[K]``: each row's run's value."""
+        return self.tensor.repeat_interleave(K // self.tensor.numel())
 
 
 def _acting_greedily() -> bool:
@@ -251,8 +282,24 @@ class _ActionSelector(TensorDictModuleBase):
 
     def set_step(self, step: int) -> None:
         """Moves the exploration parameter along its schedule (called once per training step)."""
-        if self.schedule is not None:
+        if isinstance(self.value, RunValues):
+            self.value.set_step(step)
+        elif self.schedule is not None:
             self.value.set(self.schedule(step))
+
+    def set_run_values(self, values: list[float], schedules: list) -> None:
+        """Gives each independent run its own exploration value and schedule (None: constant),
+        as :class:`RunValues` (a grid, :mod:`dcm_torchrl.grid`)."""
+        if len(values) != len(self.seeds):
+            raise ValueError(f"{len(values)} values for {len(self.seeds)} runs")
+        self.value = RunValues(values, schedules, self.device)
+        self.schedule = None
+
+    def _value(self, q: torch.Tensor) -> torch.Tensor:
+        """The exploration value for ``q [K, ..., A]``: 0-dim, or ``[K]`` per row (a grid)."""
+        if isinstance(self.value, RunValues):
+            return self.value.rows(_rows(q).shape[0])
+        return self.value.tensor
 
     def select(self, q: torch.Tensor) -> torch.Tensor:
         """Actions ``[*B, n]`` for action values ``[*B, n, A]``: greedy (ties broken at random,
@@ -277,11 +324,11 @@ class BoltzmannPolicy(_ActionSelector):
     temperature = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: boltzmann_sample(q, self.value.tensor, rng))
+        return self._draw(q, lambda rng: boltzmann_sample(q, self._value(q), rng))
 
     def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
         """:meth:`sample` at the current temperature from another stream (an evaluation's)."""
-        return boltzmann_sample(q, self.value.tensor, rng)
+        return boltzmann_sample(q, self._value(q), rng)
 
 
 class EpsilonGreedyPolicy(_ActionSelector):
@@ -293,8 +340,8 @@ class EpsilonGreedyPolicy(_ActionSelector):
     epsilon = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self.value.tensor, rng))
+        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self._value(q), rng))
 
     def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
         """:meth:`sample` at the current epsilon from another stream (an evaluation's)."""
-        return epsilon_greedy_sample(q, self.value.tensor, rng)
+        return epsilon_greedy_sample(q, self._value(q), rng)

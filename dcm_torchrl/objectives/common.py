@@ -100,7 +100,7 @@ class MultiRobotTDLoss(LossModule):
             self.convert_to_functional(q_network, "q_network", create_target_params=True)
         else:
             self.q_network = q_network
-        self.gamma = float(gamma)
+        self.gamma = float(gamma)  # or a grid's per-row values [B, 1] (dcm_torchrl.grid)
         self.waiting = waiting
         self.waiting_reward = float(waiting_reward)
 

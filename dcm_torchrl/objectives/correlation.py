@@ -80,8 +80,14 @@ def exchangeable_form(matrix: torch.Tensor) -> tuple[float, float] | None:
     return float(diagonal[0]) - b, b
 
 
-def exchangeable_mix(x: torch.Tensor, a: float, b: float) -> torch.Tensor:
-    """The fast path of :func:`mix` for ``f = a I + b 11^T``: ``a x + b sum_j x_j``, ``[B, n]``."""
+def exchangeable_mix(x: torch.Tensor, a, b) -> torch.Tensor:
+    """The fast path of :func:`mix` for ``f = a I + b 11^T``: ``a x + b sum_j x_j``, ``[B, n]``.
+
+    ``a``, ``b``: floats, or ``[B, 1]`` tensors, one form per row (:class:`RunCorrelation`);
+    then every row takes the general formula, which gives what the floats' shortcuts give.
+    """
+    if isinstance(b, torch.Tensor):
+        return a * x + b * x.sum(-1, keepdim=True)  # [B, n]
     if b == 0.0:  # identity: no sum, so that a diverged robot does not spread NaN
         return x if a == 1.0 else a * x
     mean_part = b * x.sum(-1, keepdim=True)  # [B, 1]
@@ -121,6 +127,36 @@ class StaticCorrelation(nn.Module):
 
 def _refresh_form(module: StaticCorrelation, incompatible_keys) -> None:
     module.form = exchangeable_form(module.matrix)
+
+
+class RunCorrelation(nn.Module):
+    """One fixed matrix per independent run (a grid's points, :mod:`dcm_torchrl.grid`).
+
+    ``matrices [R, n, n]``, each row-stochastic; the batch is ``R`` blocks of ``rows_per_run``
+    environments (run-major). ``forward`` returns ``f`` per row ``[B, n, n]``; when every matrix
+    is ``a I + b 11^T``, ``form`` is ``(a [B, 1], b [B, 1])``, the per-row fast path of
+    :func:`mix` (so DCM's uniform ``f`` and IQL's ``I`` share a batch at ``O(n)`` a robot).
+    """
+
+    def __init__(self, matrices: torch.Tensor, rows_per_run: int):
+        super().__init__()
+        matrices = check_row_stochastic(matrices.float())  # [R, n, n]
+        self.register_buffer("matrix", matrices.repeat_interleave(rows_per_run, 0))  # [B, n, n]
+        forms = [exchangeable_form(m) for m in matrices]
+        self.form = None
+        if all(f is not None for f in forms):
+            a, b = (torch.tensor([f[k] for f in forms]) for k in (0, 1))  # [R] each
+            rows = (
+                x.repeat_interleave(rows_per_run).view(-1, 1).to(matrices.device) for x in (a, b)
+            )
+            self.form = tuple(rows)  # ([B, 1], [B, 1])
+
+    @property
+    def n_agents(self) -> int:
+        return self.matrix.shape[-1]
+
+    def forward(self, position: torch.Tensor | None = None) -> torch.Tensor:
+        return self.matrix  # [B, n, n]
 
 
 def neighbors(

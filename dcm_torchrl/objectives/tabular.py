@@ -80,13 +80,46 @@ class TabularQUpdate:
         sums_size = size if self.beta is not None else 0  # only hysteresis sums the errors
         self._sums = torch.zeros(sums_size, dtype=table.dtype, device=table.device)
 
+    def set_run_rates(self, alphas: list[float], betas: list, schedules: list, rows: int) -> None:
+        """Gives each independent run its own step sizes (a grid's points, :mod:`dcm_torchrl.grid`).
+
+        ``alphas``, ``betas`` (None: no hysteresis), ``schedules`` (None: constant): one per run
+        of ``rows`` environments each (run-major). The samples then carry their run's rates as
+        tensors, and each run steps exactly as it would alone.
+        """
+        table = self.table.table
+        n = self.table.n_agents
+        per_sample = rows * n  # the samples of one run, [B, n] flattened
+
+        def samples(values: list[float]) -> torch.Tensor:  # [R] -> [B * n]
+            column = torch.tensor(values, dtype=table.dtype, device=table.device)
+            return column.repeat_interleave(per_sample)
+
+        self.alpha = samples(alphas)
+        hysteretic = any(b is not None for b in betas)
+        self.beta = (
+            samples([a if b is None else b for a, b in zip(alphas, betas, strict=True)])
+            if hysteretic
+            else None
+        )
+        if hysteretic and self._counts is not None and self._sums.numel() == 0:
+            self._allocate_scratch()  # hysteresis sums the TD errors per entry
+        self.schedule = None
+        self._scale = None
+        if any(sch is not None for sch in schedules):
+            self._scale = RunScale(alphas, schedules, rows, table.dtype, table.device)
+
     def set_step(self, step: int) -> None:
         """Moves the step size along its schedule (once per training step)."""
-        if self.schedule is not None:
+        if isinstance(self._scale, RunScale):
+            self._scale.set_step(step)
+        elif self.schedule is not None:
             self._scale.set(self.schedule(step) / self.alpha)
 
     @property
     def current_alpha(self) -> float:
+        if isinstance(self.alpha, torch.Tensor):
+            raise ValueError("a grid's runs have a step size each; read it from their configs")
         return self.alpha if self._scale is None else self.alpha * self._scale.host
 
     @torch.no_grad()
@@ -117,7 +150,8 @@ class TabularQUpdate:
         else:
             if self._counts is None:  # built with duplicates=False, yet given duplicates
                 self._allocate_scratch()
-            dq, share = scatter_mean(
+            mean = scatter_mean if not isinstance(self.alpha, torch.Tensor) else scatter_mean_rates
+            dq, share = mean(
                 flat_table, self._counts, self._sums, *samples, self.alpha, self.beta
             )  # [B*n] each
         return {"dq": dq.view_as(delta), "share": share.view_as(delta)}  # [B, n] each
@@ -178,12 +212,36 @@ def _step_unique(
     return new - q_old, weight
 
 
-def _rate(mean_delta, delta: torch.Tensor, alpha: float, beta: float | None):
+def _rate(mean_delta, delta: torch.Tensor, alpha, beta):
     """The step size of each sample: ``alpha``, or ``beta`` where its entry's mean TD error is
-    negative (hysteresis); a ``[N]`` tensor in ``delta``'s dtype (exact for float64 tables)."""
+    negative (hysteresis); a ``[N]`` tensor in ``delta``'s dtype (exact for float64 tables).
+    ``alpha``, ``beta``: floats, or ``[N]`` per-sample tensors (a grid's runs)."""
     if beta is None:
         return alpha
+    if isinstance(beta, torch.Tensor):
+        return torch.where(mean_delta < 0, beta, alpha)
     return torch.full_like(delta, alpha).masked_fill_(mean_delta < 0, beta)
+
+
+class RunScale:
+    """The step-size decay of each run of a grid: ``alpha_t / alpha`` per run, as ``[B, 1]``
+    rows in the table's dtype (what :class:`~dcm_torchrl.compiled.DeviceValue` is to one run),
+    set from the host once per step and written in place, so a compiled step reads it."""
+
+    def __init__(self, alphas, schedules, rows: int, dtype, device):
+        self.alphas, self.schedules, self.rows = list(alphas), list(schedules), rows
+        self.tensor = torch.ones(len(alphas) * rows, 1, dtype=dtype, device=device)  # [B, 1]
+        self._host: list[float] | None = None
+
+    def set_step(self, step: int) -> None:
+        values = [
+            1.0 if sch is None else sch(step) / a
+            for a, sch in zip(self.alphas, self.schedules, strict=True)
+        ]
+        if values != self._host:
+            self._host = values
+            column = torch.tensor(values, dtype=self.tensor.dtype)  # [R]
+            self.tensor.copy_(column.repeat_interleave(self.rows).view(-1, 1))
 
 
 def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:
@@ -198,11 +256,34 @@ def _scatter_mean_shapes(flat_table, counts, sums, index, q_old, delta, weight, 
     return torch.empty_like(delta), torch.empty_like(delta)
 
 
+def _scatter_mean_rates(
+    flat_table: torch.Tensor,
+    counts: torch.Tensor,
+    sums: torch.Tensor,
+    index: torch.Tensor,
+    q_old: torch.Tensor,
+    delta: torch.Tensor,
+    weight: torch.Tensor,
+    alpha: torch.Tensor,
+    beta: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_scatter_mean` with per-sample rates ``alpha``, ``beta`` ``[N]`` (a grid)."""
+    return _scatter_mean(flat_table, counts, sums, index, q_old, delta, weight, alpha, beta)
+
+
 #: :func:`_scatter_mean`, called as an opaque op by a compiled step: inductor's CPU scatter-add (a
 #: compare-and-swap loop per element) is several times slower than ATen's ``index_add_``.
 scatter_mean = opaque_when_compiled(
     "dcm_torchrl::scatter_mean_",
     _scatter_mean,
+    mutates_args=("flat_table", "counts", "sums"),
+    fake=_scatter_mean_shapes,
+)
+
+#: :func:`scatter_mean` with per-sample rates (a grid's runs), the same opaque op for a graph.
+scatter_mean_rates = opaque_when_compiled(
+    "dcm_torchrl::scatter_mean_rates_",
+    _scatter_mean_rates,
     mutates_args=("flat_table", "counts", "sums"),
     fake=_scatter_mean_shapes,
 )

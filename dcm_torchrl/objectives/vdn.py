@@ -40,10 +40,10 @@ class VDNLoss(MultiRobotTDLoss):
         reward, acting, update = self._waiting_rules(reward, waiting)
         member = acting.to(reward.dtype) if self.waiting == "excluded" else torch.ones_like(reward)
         next_value = next_q.detach().amax(-1)  # V_j(s'_j), [B, n]
-        not_done = (~terminated).to(reward.dtype)  # [B]
+        not_done = (~terminated).unsqueeze(-1).to(reward.dtype)  # [B, 1]
         delta = (
-            (reward * member).sum(-1)
-            + self.gamma * not_done * (next_value * member).sum(-1)
-            - (q_taken * member).sum(-1)
-        )  # [B] the team's TD error
-        return delta.unsqueeze(-1).expand_as(q_taken), update
+            (reward * member).sum(-1, keepdim=True)
+            + self.gamma * not_done * (next_value * member).sum(-1, keepdim=True)
+            - (q_taken * member).sum(-1, keepdim=True)
+        )  # [B, 1] the team's TD error
+        return delta.expand_as(q_taken), update
