@@ -103,18 +103,10 @@ def check_grid(grid: Mapping, algo) -> dict[str, list]:
             )
         field = key.split(".", 1)[1]
         if not any(f.name == field for f in dataclasses.fields(algo)):
-            raise ConfigError(
-                f"grid.{key}: algo={algo.name} has no {field}"
-                + (
-                    " (it is f = I; use algo=dcm with correlation=identity)"
-                    if field
-                    in (
-                        "correlation",
-                        "self_weight",
-                    )
-                    else ""
-                )
-            )
+            hint = ""
+            if field in ("correlation", "self_weight"):
+                hint = " (it is f = I; use algo=dcm with correlation=identity)"
+            raise ConfigError(f"grid.{key}: algo={algo.name} has no {field}{hint}")
         if not values:
             raise ConfigError(f"grid.{key} has no values; give a list, e.g. grid.{key}=[a,b]")
         if field == "correlation" and "neighbors" in values:

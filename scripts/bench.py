@@ -138,6 +138,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--sweep-steps", type=int, default=100_000, help="steps of each run")
     parser.add_argument(
+        "--sweep-extra",
+        default="",
+        help="train.py overrides for both sides of the sweep case, e.g. eval_interval=0",
+    )
+    parser.add_argument(
         "--sweep-sample", type=int, default=2, help="sequential jobs measured (extrapolated)"
     )
     parser.add_argument("--neural-batch", default=None, help="B of the neural step (1024)")
@@ -195,9 +200,10 @@ def main(argv=None) -> int:
     )
     start = time.perf_counter()
     results = run_all(args, device) if args.tabular or args.neural else []
-    sweep = (
-        bench_sweep(args.sweep_steps, args.sweep_sample, args.out / "sweep") if args.sweep else None
-    )
+    sweep = None
+    if args.sweep:
+        extra = tuple(args.sweep_extra.split())
+        sweep = bench_sweep(args.sweep_steps, args.sweep_sample, args.out / "sweep", extra)
     machine["load_avg_end"] = list(os.getloadavg())
     data = {
         "machine": machine,
@@ -220,6 +226,7 @@ def main(argv=None) -> int:
             "sweep": args.sweep,
             "sweep_steps": args.sweep_steps,
             "sweep_sample": args.sweep_sample,
+            "sweep_extra": args.sweep_extra,
             "device": str(device),
             "argv": sys.argv[1:] if argv is None else list(argv),
         },

@@ -921,3 +921,29 @@ def test_careful_reference_steps_exactly_like_the_package(B, n):
         entry = (t.observation * 4 + t.action + torch.arange(n) * ref.n_states * 4)[~t.waiting]
         events["duplicates"] += entry.numel() - entry.unique().numel()
     assert all(events[k] > 0 for k in ("captures", "truncations", "holders", "duplicates")), events
+
+
+# ------------------------------------------------------------------ the sweep case
+def test_sweep_case_times_the_grid_as_one_process_against_single_runs(tmp_path):
+    """``--sweep-only``: the 90-run grid as one real train.py process and one of its jobs as its
+    own process; the ratio is the extrapolated sequential time over the grid's, the runs land
+    in run directories, and the report prints what was measured."""
+    out = tmp_path / "sweep"
+    argv = ["--sweep-only", "--sweep-steps", "20", "--sweep-sample", "1", "--out", str(out)]
+    argv += ["--sweep-extra", "eval_interval=0 log_interval=10"]  # both sides; no evaluation
+    run = _run_main(argv)
+    assert run["rc"] == 0
+    sweep = run["data"]["sweep"]
+    assert sweep["runs"] == 90 and sweep["steps"] == 20 and len(sweep["sequential_wall_s"]) == 1
+    assert sweep["extra"] == ["eval_interval=0", "log_interval=10"]
+    assert "eval_interval=0 log_interval=10 grid.algo.alpha=" in sweep["grid_command"]
+    assert all("eval_interval=0 log_interval=10" in job for job in sweep["sequential_sample"])
+    assert sweep["sequential_estimate_s"] == pytest.approx(90 * sweep["sequential_wall_s"][0])
+    assert sweep["speedup"] == pytest.approx(sweep["sequential_estimate_s"] / sweep["grid_wall_s"])
+    assert sweep["grid_peak_rss_mb"] > 100 and sweep["sequential_peak_rss_mb"] > 100
+    grid_runs = list((out / "sweep" / "grid").rglob("summary.json"))
+    assert len(grid_runs) == 90  # every (point, seed) of the grid, a run directory each
+    assert len(list((out / "sweep" / "sequential").rglob("summary.json"))) == 1
+    assert "### A sweep as one batched run" in run["md"]
+    assert f"**{sweep['speedup']:.1f}x**" in run["md"]
+    assert run["data"]["results"] == []  # --sweep-only: nothing else timed

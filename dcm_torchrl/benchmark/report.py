@@ -87,7 +87,7 @@ def format_report(data: dict) -> str:
         f"Median of {s['repeats']} repetitions of ~{s['seconds']} s each; "
         f"the whole run took {data['wall_s']:.0f} s.",
     ]
-    busy = max([r["load_1min"] for r in res], default=0.0)
+    busy = max([r["load_1min"] for r in res], default=m["load_avg_start"][0])
     if m["load_avg_start"][0] > 0.5 or busy > m["torch_threads"] + 0.5:
         out.append(
             "**Measured under load**: other work was running (1-min load "

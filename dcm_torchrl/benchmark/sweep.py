@@ -32,23 +32,26 @@ _WRAPPER = (
 )
 
 
-def common_overrides(steps: int) -> list[str]:
-    return ["env=moving_target", "robots=8", "num_envs=1", f"total_steps={steps}", "progress=false"]
+def common_overrides(steps: int, extra: tuple[str, ...] = ()) -> list[str]:
+    """What both sides run with: train.py's defaults but these, and ``extra`` (e.g.
+    ``eval_interval=0``: no greedy evaluations)."""
+    fixed = ["env=moving_target", "robots=8", "num_envs=1", f"total_steps={steps}"]
+    return [*fixed, "progress=false", *extra]
 
 
-def grid_overrides(steps: int) -> list[str]:
+def grid_overrides(steps: int, extra: tuple[str, ...] = ()) -> list[str]:
     return [
-        *common_overrides(steps),
+        *common_overrides(steps, extra),
         f"grid.algo.alpha=[{','.join(ALPHAS)}]",
         f"grid.algo.correlation=[{','.join(CORRELATIONS)}]",
         f"runs={SEEDS}",
     ]
 
 
-def sequential_jobs(steps: int) -> list[list[str]]:
+def sequential_jobs(steps: int, extra: tuple[str, ...] = ()) -> list[list[str]]:
     """The 90 single-run command lines, in grid order (point-major, then seeds)."""
     return [
-        [*common_overrides(steps), f"algo.alpha={a}", f"algo.correlation={c}", f"seed={s}"]
+        [*common_overrides(steps, extra), f"algo.alpha={a}", f"algo.correlation={c}", f"seed={s}"]
         for a, c in itertools.product(ALPHAS, CORRELATIONS)
         for s in range(SEEDS)
     ]
@@ -68,20 +71,21 @@ def timed_train(overrides: list[str], cwd: Path) -> dict:
     return {"wall_s": wall, "peak_rss_mb": int(peak[-1]) / 1024 if peak else None}
 
 
-def bench_sweep(steps: int, sample: int, out: Path) -> dict:
+def bench_sweep(steps: int, sample: int, out: Path, extra: tuple[str, ...] = ()) -> dict:
     """The grid as one process and ``sample`` of its jobs one process each, extrapolated."""
-    jobs = sequential_jobs(steps)
+    jobs = sequential_jobs(steps, extra)
     picked = [jobs[round(i * (len(jobs) - 1) / max(sample - 1, 1))] for i in range(sample)]
     print(f"  sweep: {sample} of the {len(jobs)} jobs, one process each ...", flush=True)
     sequential = [timed_train(job, out / "sequential") for job in picked]
     print(f"  sweep: the {len(jobs)} runs as one batched process ...", flush=True)
-    grid = timed_train(grid_overrides(steps), out / "grid")
+    grid = timed_train(grid_overrides(steps, extra), out / "grid")
     per_job = sum(s["wall_s"] for s in sequential) / len(sequential)
     estimate = per_job * len(jobs)
     result = {
         "steps": steps,
         "runs": len(jobs),
-        "grid_command": "python train.py " + " ".join(grid_overrides(steps)),
+        "extra": list(extra),
+        "grid_command": "python train.py " + " ".join(grid_overrides(steps, extra)),
         "grid_wall_s": grid["wall_s"],
         "grid_peak_rss_mb": grid["peak_rss_mb"],
         "sequential_sample": [" ".join(j) for j in picked],
