@@ -2,7 +2,7 @@
 
 The eager step is the reference. Each case compiles once (tens of seconds on a small CPU), so
 there are two: the shared learner with duplicate entries (the custom scatter op) on the moving
-target, and a grid (``grid.*``) of independent runs of one environment each (run offsets, the
+target (the configuration the benchmark's test compiles too), and a grid (``grid.*``) of independent runs of one environment each (run offsets, the
 in-graph store, per-run epsilons and hysteresis rates) on box pushing with an annealed epsilon,
 which also checks that changing exploration values do not recompile.
 """
@@ -20,7 +20,10 @@ from dcm_torchrl.trainer import Trainer
 @pytest.mark.parametrize(
     "overrides",
     [
-        ["env=moving_target", "robots=3", "num_envs=8", "runs=2", "algo=dcm"],
+        # the configuration tests/test_bench.py times compiled (B = 4, n = 2, the paper's
+        # constant settings), so that with a cold inductor cache one of the two compiles
+        # is a cache hit
+        ["env=moving_target", "robots=2", "num_envs=4", "algo=dcm", "preset=paper"],
         [
             "env=box_pushing",
             "robots=2",
