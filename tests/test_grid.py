@@ -128,7 +128,7 @@ def test_points_are_the_product_of_the_values_first_key_outermost():
     ],
 )
 def test_keys_that_cannot_vary_are_refused_naming_why(override, message):
-    with pytest.raises(ConfigError, match="") as error:
+    with pytest.raises(ConfigError) as error:
         compose_config([override])
     assert message in str(error.value)
     if "cannot vary" in message:

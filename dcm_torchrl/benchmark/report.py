@@ -130,28 +130,24 @@ def format_report(data: dict) -> str:
             "",
         ]
 
-    careful_rows = []
-    for r in pkg:
-        if r["env"] != "moving_target":
-            continue
-        B, n = r["B"], r["n"]
-        ref = get.get(("careful", "moving_target", "train", B, n))
-        if ref is None:
-            continue
-        careful_rows.append(
-            [
-                str(B),
-                str(n),
-                fmt_rate(ref["agent_steps_per_s"]),
-                *(
-                    fmt_ratio(rat.get(("moving_target", lv, B, n), {}).get("vs_careful"))
-                    for lv in ("train", COMPILED)
-                    if lv in levels
-                ),
-            ]
-        )
+    def against(impl: str, ratio_key: str, shown_levels) -> list[list[str]]:
+        """Per moving-target package row: B, n, the reference's train rate, ratios per level."""
+        rows = []
+        for r in pkg:
+            ref = get.get((impl, "moving_target", "train", r["B"], r["n"]))
+            if r["env"] != "moving_target" or ref is None:
+                continue
+            key = ("moving_target", r["B"], r["n"])
+            ratios = [rat.get((key[0], lv, *key[1:]), {}).get(ratio_key) for lv in shown_levels]
+            rows.append(
+                [str(r["B"]), str(r["n"]), fmt_rate(ref["agent_steps_per_s"])]
+                + [fmt_ratio(x) for x in ratios]
+            )
+        return rows
+
+    shown = [lv for lv in ("train", COMPILED) if lv in levels]
+    careful_rows = against("careful", "vs_careful", shown)
     if careful_rows:
-        shown = [lv for lv in ("train", COMPILED) if lv in levels]
         out += [
             "### Against the careful reference (c), eager torch written for speed (moving target)",
             "",
@@ -168,25 +164,7 @@ def format_report(data: dict) -> str:
             "",
         ]
 
-    raw_rows = []
-    for r in pkg:
-        if r["env"] != "moving_target":
-            continue
-        B, n = r["B"], r["n"]
-        raw = get.get(("raw_torch", "moving_target", "train", B, n))
-        if raw is None:
-            continue
-        raw_rows.append(
-            [
-                str(B),
-                str(n),
-                fmt_rate(raw["agent_steps_per_s"]),
-                *(
-                    fmt_ratio(rat.get(("moving_target", lv, B, n), {}).get("vs_raw_torch"))
-                    for lv in levels
-                ),
-            ]
-        )
+    raw_rows = against("raw_torch", "vs_raw_torch", levels)
     if raw_rows:
         out += [
             "### Against reference (a), raw batched torch (moving target)",
