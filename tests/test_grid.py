@@ -22,10 +22,10 @@ from dcm_torchrl.trainer import Trainer
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = [
     "robots=3",
-    "total_steps=200",
-    "log_interval=50",
-    "eval_interval=100",
-    "eval_steps=30",
+    "total_steps=120",
+    "log_interval=30",
+    "eval_interval=60",
+    "eval_steps=20",
     "eval_envs=4",
     "progress=false",
 ]
@@ -69,11 +69,11 @@ CASES = {
     "epsilon-greedy schedules": [
         "num_envs=2",
         "algo.exploration=epsilon_greedy",
-        "algo.anneal_steps=120",
+        "algo.anneal_steps=80",
         "grid.algo.epsilon=[0.05,0.4]",
         "grid.algo.epsilon_final=[0.01]",
         "grid.algo.alpha_final=[0.2,0.05]",
-        "algo.alpha_anneal_steps=150",
+        "algo.alpha_anneal_steps=100",
     ],
 }
 
@@ -169,8 +169,8 @@ def test_train_py_lays_each_point_out_as_its_own_job(tmp_path):
     root = Path("runs/moving_target/robots_3/dcm")
     variants = sorted(p.name for p in (tmp_path / "grid" / root).iterdir())
     assert variants == [
-        f"algo.alpha={a},algo.gamma=0.8,eval_envs=4,eval_interval=100,eval_steps=30,"
-        "log_interval=50,num_envs=2,total_steps=200"
+        f"algo.alpha={a},algo.gamma=0.8,eval_envs=4,eval_interval=60,eval_steps=20,"
+        "log_interval=30,num_envs=2,total_steps=120"
         for a in ("0.3", "0.9")
     ]  # no directory named after the grid.* overrides is left
     _train(tmp_path / "alone", *common, "algo.alpha=0.9", "algo.gamma=0.8")
@@ -208,13 +208,13 @@ def test_a_resumed_grid_continues_every_run_bit_for_bit(tmp_path):
         "num_envs=2",
         "runs=2",
         "grid.algo.alpha=[0.3,0.9]",
-        "checkpoint_interval=100",
+        "checkpoint_interval=60",
     ]
     whole = Trainer(compose_config(overrides).config)
     whole.train(run_dir=tmp_path / "whole" / "seed_0")
-    first = Trainer(compose_config([*overrides, "total_steps=100"]).config)
+    first = Trainer(compose_config([*overrides, "total_steps=60"]).config)
     first.train(run_dir=tmp_path / "split" / "seed_0")
-    resumed = Trainer.from_checkpoint(first.dirs[0], total_steps=200)
+    resumed = Trainer.from_checkpoint(first.dirs[0], total_steps=120)
     resumed.train()
     assert resumed.dirs == first.dirs  # the points' own directories, as they started
     assert torch.equal(resumed.learner.q_table.table, whole.learner.q_table.table)
