@@ -87,6 +87,30 @@ class DeviceValue:
             self.tensor.fill_(value)
 
 
+class RunValues:
+    """:class:`DeviceValue` for independent runs that each have their own value (a grid's
+    points, :mod:`dcm_torchrl.grid`): ``[R]`` on the device in ``dtype``, set from the host
+    once per step from ``values_at[r](step)``, written in place (so a compiled step reads every
+    new value without recompiling) and only when a value changed. :meth:`rows` expands it to
+    a batch of ``R`` blocks of environments (run-major)."""
+
+    def __init__(self, values_at: list, device, dtype: torch.dtype = torch.float64):
+        self.values_at = list(values_at)  # one callable step -> float per run
+        self.tensor = torch.zeros(len(self.values_at), dtype=dtype, device=device)  # [R]
+        self.host: list[float] | None = None
+        self.set_step(0)
+
+    def set_step(self, step: int) -> None:
+        values = [float(value_at(step)) for value_at in self.values_at]
+        if values != self.host:
+            self.host = values
+            self.tensor.copy_(torch.tensor(values, dtype=self.tensor.dtype))
+
+    def rows(self, K: int) -> torch.Tensor:
+        """``[K]``: each row's run's value."""
+        return self.tensor.repeat_interleave(K // self.tensor.numel())
+
+
 def opaque_when_compiled(
     name: str, fn: Callable, *, mutates_args: tuple[str, ...], fake: Callable
 ) -> Callable:

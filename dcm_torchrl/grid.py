@@ -36,6 +36,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from dcm_torchrl.errors import ConfigError
 
 #: The keys a grid may vary: per-run numbers and matrices of the tabular learners.
@@ -182,8 +184,6 @@ def apply_grid(learner, algos: list, env, varied: set[str]) -> None:
     config per independent run of ``env``, run-major): discount, step sizes and their decay,
     the exploration value and its schedule, and, when ``varied`` names a correlation key, one
     fixed matrix per run. What a run computes with them is what it computes alone."""
-    import torch
-
     from dcm_torchrl.algorithms import entry_rate, exploration_schedule, step_size_schedule
     from dcm_torchrl.objectives.correlation import RunCorrelation, make_correlation
 
@@ -199,8 +199,7 @@ def apply_grid(learner, algos: list, env, varied: set[str]) -> None:
         [step_size_schedule(a, alpha) for a, alpha in zip(algos, alphas, strict=True)],
         rows,
     )
-    schedules = [exploration_schedule(a) for a in algos]
-    policy.set_run_values([s.start for s in schedules], schedules)
+    policy.set_run_values([exploration_schedule(a) for a in algos])
     if varied & {"algo.correlation", "algo.self_weight"}:
         matrices = torch.stack(
             [make_correlation(a.correlation, n, self_weight=a.self_weight).matrix for a in algos]

@@ -393,8 +393,8 @@ class CarefulMovingTarget:
         torch.amax(self.q_rows, -1, out=self.value)  # [B, n] V_j(s'_j)
         torch.sum(self.value, -1, keepdim=True, out=self.mixed)
         self.mixed.mul_(1.0 / n)  # [B, 1] the uniform f's mix
-        torch.logical_not(self.terminated.unsqueeze(1), out=self.below[:, :1, 0])
-        self.not_done.copy_(self.below[:, :1, 0]).mul_(self.gamma)
+        torch.logical_not(self.terminated, out=self.free)  # `free` is read no more this step
+        self.not_done.copy_(self.free.unsqueeze(1)).mul_(self.gamma)
         self.mixed.mul_(self.not_done)
         torch.add(self.row_base, self.obs, out=self.entry)
         self.entry.mul_(A).add_(action)

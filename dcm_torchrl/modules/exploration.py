@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from dcm_torchrl.compiled import DeviceValue
+from dcm_torchrl.compiled import DeviceValue, RunValues
 from dcm_torchrl.rng import CounterRNG, env_keys
 
 Random = CounterRNG | torch.Generator
@@ -194,32 +194,6 @@ class Schedule:
         return self.start * (self.end / self.start) ** frac
 
 
-class RunValues:
-    """The exploration value of each independent run (a grid's points, :mod:`dcm_torchrl.grid`):
-    a ``[R]`` float64 device tensor, set from the host along each run's schedule, expanded to
-    the rows of a batch (``R`` blocks of environments, run-major) when a policy samples."""
-
-    def __init__(self, values: list[float], schedules: list, device):
-        self.schedules = list(schedules)
-        self.tensor = torch.zeros(len(values), dtype=torch.float64, device=device)  # [R]
-        self.host: list[float] | None = None
-        self.set([float(v) if s is None else s(0) for v, s in zip(values, schedules, strict=True)])
-
-    def set(self, values: list[float]) -> None:
-        if values != self.host:
-            self.host = list(values)
-            self.tensor.copy_(torch.tensor(self.host, dtype=torch.float64))
-
-    def set_step(self, step: int) -> None:
-        self.set(
-            [v if s is None else s(step) for v, s in zip(self.host, self.schedules, strict=True)]
-        )
-
-    def rows(self, K: int) -> torch.Tensor:
-        """``[K]``: each row's run's value."""
-        return self.tensor.repeat_interleave(K // self.tensor.numel())
-
-
 def _acting_greedily() -> bool:
     return exploration_type() not in (ExplorationType.RANDOM, None)
 
@@ -287,12 +261,12 @@ class _ActionSelector(TensorDictModuleBase):
         elif self.schedule is not None:
             self.value.set(self.schedule(step))
 
-    def set_run_values(self, values: list[float], schedules: list) -> None:
-        """Gives each independent run its own exploration value and schedule (None: constant),
-        as :class:`RunValues` (a grid, :mod:`dcm_torchrl.grid`)."""
-        if len(values) != len(self.seeds):
-            raise ValueError(f"{len(values)} values for {len(self.seeds)} runs")
-        self.value = RunValues(values, schedules, self.device)
+    def set_run_values(self, schedules: list[Schedule]) -> None:
+        """Gives each independent run its own exploration schedule (a grid,
+        :mod:`dcm_torchrl.grid`), as :class:`~dcm_torchrl.compiled.RunValues` (float64)."""
+        if len(schedules) != len(self.seeds):
+            raise ValueError(f"{len(schedules)} schedules for {len(self.seeds)} runs")
+        self.value = RunValues(schedules, self.device)
         self.schedule = None
 
     def _value(self, q: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import torch
 
-from dcm_torchrl.compiled import DeviceValue, opaque_when_compiled
+from dcm_torchrl.compiled import DeviceValue, RunValues, opaque_when_compiled
 from dcm_torchrl.modules.qtable import QTable
 from dcm_torchrl.transition import Transition
 
@@ -106,12 +106,16 @@ class TabularQUpdate:
             self._allocate_scratch()  # hysteresis sums the TD errors per entry
         self.schedule = None
         self._scale = None
-        if any(sch is not None for sch in schedules):
-            self._scale = RunScale(alphas, schedules, rows, table.dtype, table.device)
+        if any(sch is not None for sch in schedules):  # alpha_t / alpha per run, as one run's
+            scales = [
+                (lambda step, s=sch, a=alpha: s(step) / a) if sch is not None else (lambda _: 1.0)
+                for sch, alpha in zip(schedules, alphas, strict=True)
+            ]
+            self._scale = RunValues(scales, table.device, dtype=table.dtype)
 
     def set_step(self, step: int) -> None:
         """Moves the step size along its schedule (once per training step)."""
-        if isinstance(self._scale, RunScale):
+        if isinstance(self._scale, RunValues):
             self._scale.set_step(step)
         elif self.schedule is not None:
             self._scale.set(self.schedule(step) / self.alpha)
@@ -141,7 +145,9 @@ class TabularQUpdate:
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
-        if self._scale is not None:  # alpha_t / alpha
+        if isinstance(self._scale, RunValues):  # a grid: each row's run's alpha_t / alpha
+            delta = delta * self._scale.rows(delta.shape[0]).unsqueeze(-1)  # [B, 1], delta's dtype
+        elif self._scale is not None:  # alpha_t / alpha
             delta = delta * self._scale.tensor  # a 0-dim float64: the product stays in delta.dtype
         weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
         samples = (index.reshape(-1), q_taken.reshape(-1), delta.reshape(-1), weight)  # [B*n]
@@ -221,27 +227,6 @@ def _rate(mean_delta, delta: torch.Tensor, alpha, beta):
     if isinstance(beta, torch.Tensor):
         return torch.where(mean_delta < 0, beta, alpha)
     return torch.full_like(delta, alpha).masked_fill_(mean_delta < 0, beta)
-
-
-class RunScale:
-    """The step-size decay of each run of a grid: ``alpha_t / alpha`` per run, as ``[B, 1]``
-    rows in the table's dtype (what :class:`~dcm_torchrl.compiled.DeviceValue` is to one run),
-    set from the host once per step and written in place, so a compiled step reads it."""
-
-    def __init__(self, alphas, schedules, rows: int, dtype, device):
-        self.alphas, self.schedules, self.rows = list(alphas), list(schedules), rows
-        self.tensor = torch.ones(len(alphas) * rows, 1, dtype=dtype, device=device)  # [B, 1]
-        self._host: list[float] | None = None
-
-    def set_step(self, step: int) -> None:
-        values = [
-            1.0 if sch is None else sch(step) / a
-            for a, sch in zip(self.alphas, self.schedules, strict=True)
-        ]
-        if values != self._host:
-            self._host = values
-            column = torch.tensor(values, dtype=self.tensor.dtype)  # [R]
-            self.tensor.copy_(column.repeat_interleave(self.rows).view(-1, 1))
 
 
 def _clear(scratch: torch.Tensor, index: torch.Tensor) -> None:
