@@ -25,13 +25,19 @@ _M1, _M2 = 0x7FEB352D, 0x846CA68B  # lowbias32 multipliers
 
 
 def mix32(x: torch.Tensor) -> torch.Tensor:
-    """``lowbias32`` on int64 tensors holding 32-bit values; returns values in ``[0, 2**32)``."""
+    """``lowbias32`` on int64 tensors holding 32-bit values; returns values in ``[0, 2**32)``.
+
+    In place on its own copy (the first ``&``): a large batch's temporaries are fresh pages on a
+    CPU, and these ten passes are most of a draw, so four allocations instead of ten halve
+    its time at ``[16384, 8]``. A compiled step fuses them whichever way they are written.
+    """
     x = x & MASK32
-    x = x ^ (x >> 16)
-    x = (x * _M1) & MASK32
-    x = x ^ (x >> 15)
-    x = (x * _M2) & MASK32
-    return x ^ (x >> 16)
+    x ^= x >> 16
+    x.mul_(_M1).bitwise_and_(MASK32)
+    x ^= x >> 15
+    x.mul_(_M2).bitwise_and_(MASK32)
+    x ^= x >> 16
+    return x
 
 
 def mix32_int(x: int) -> int:

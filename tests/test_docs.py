@@ -258,6 +258,10 @@ def _parses(script: str, args: list[str]) -> None:
         module.main(args)
 
 
+#: pytest options the docs use that take a value (pytest-xdist's workers and distribution).
+PYTEST_VALUED_OPTIONS = ("-n", "--dist", "-k", "-p")
+
+
 def _check(words: list[str], monkeypatch, capsys) -> None:
     program, *args = words
     if program == "pip":
@@ -278,8 +282,12 @@ def _check(words: list[str], monkeypatch, capsys) -> None:
     if target == "-m":
         module, *paths = rest
         assert module == "pytest"
-        for path in (p for p in paths if not p.startswith("-")):
-            assert (ROOT / path.split("::")[0]).exists(), path
+        valued = iter(paths)
+        for word in valued:
+            if word in PYTEST_VALUED_OPTIONS:
+                next(valued)  # the option's value (-n auto), not a path
+            elif not word.startswith("-"):
+                assert (ROOT / word.split("::")[0]).exists(), word
     elif target == "train.py" and rest == ["--help"]:
         from helpers import train_py_in_process
 

@@ -18,6 +18,8 @@ N_MOVES = len(ACTION_NAMES)
 
 # (d_row, d_col) per action; index N_MOVES is "stay", used by the moving target.
 _DELTAS = ((-1, 0), (1, 0), (0, -1), (0, 1), (0, 0))
+#: The index of "stay" in the move table of :func:`deltas` (never blocked).
+STAY = N_MOVES
 
 
 def deltas(device: torch.device | str | None = None) -> torch.Tensor:
@@ -53,7 +55,9 @@ def move(
         # Clamp first so that off-grid candidates index a valid cell; they are blocked anyway.
         flat = row.clamp(0, height - 1) * width + col.clamp(0, width - 1)
         blocked = blocked | walls[flat]
-    return torch.where(blocked.unsqueeze(-1), position, candidate), blocked
+    # The condition stacked to [*B, 2], not broadcast from [*B, 1]: a broadcast last dim of 2
+    # makes the CPU kernel loop two elements at a time (about twice the cost of both ops).
+    return torch.where(torch.stack((blocked, blocked), -1), position, candidate), blocked
 
 
 def cell_index(position: torch.Tensor, width: int) -> torch.Tensor:
@@ -67,8 +71,10 @@ def cell_position(index: torch.Tensor, width: int) -> torch.Tensor:
 
 
 def same_cell(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """True where two broadcastable ``[..., 2]`` position tensors name the same cell."""
-    return (a == b).all(-1)
+    """True where two broadcastable ``[..., 2]`` position tensors name the same cell.
+
+    Per coordinate (``[...]`` passes), not ``(a == b).all(-1)``: see :func:`move`."""
+    return (a[..., 0] == b[..., 0]) & (a[..., 1] == b[..., 1])
 
 
 def bfs_distances(walls: torch.Tensor, height: int, width: int, source: int) -> torch.Tensor:

@@ -156,9 +156,9 @@ class MovingTargetEnv(MultiRobotGridEnv):
         G = self.grid_size
         position, target, holding = state["position"], state["target"], state["waiting"]
 
-        # 1. searching robots move; holders stay put and earn nothing.
-        moved, bumped = grid.move(position, action, self.move_table, G, G)  # [B, n, 2], [B, n]
-        position = torch.where(holding.unsqueeze(-1), position, moved)
+        # 1. searching robots move; holders stay put (their action is "stay") and earn nothing.
+        action = action.masked_fill(holding, grid.STAY)  # [B, n]
+        position, bumped = grid.move(position, action, self.move_table, G, G)  # [B, n, 2], [B, n]
         reward = torch.where(bumped, self.bump_reward, self.step_reward)  # [B, n]
         reward = reward.masked_fill(holding, 0.0)
 

@@ -71,7 +71,10 @@ class QTable(nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         rows = self.rows(observation)  # [*B, n]
-        return self.flat_rows()[rows]  # [*B, n, A]
+        # index_select, not flat_rows()[rows]: the same rows, 3-5x faster on a CPU (advanced
+        # indexing goes through a general TensorIterator gather; this copies whole rows).
+        values = torch.index_select(self.flat_rows(), 0, rows.reshape(-1))  # [B * n, A]
+        return values.view(*rows.shape, self.n_actions)  # [*B, n, A]
 
     def run_tables(self) -> torch.Tensor:
         """The table as ``[R, n, S, A]`` (a view), whatever ``n_runs``."""
