@@ -48,7 +48,8 @@ def move(
         ``(new_position [*B, 2], blocked [*B])``: ``blocked`` is True where the move would have
         left the grid or entered a wall (a "stay" is never blocked).
     """
-    candidate = position + move_table[action]  # [*B, 2]
+    delta = torch.index_select(move_table, 0, action.reshape(-1))  # [prod(*B), 2]
+    candidate = position + delta.view(position.shape)  # [*B, 2]
     row, col = candidate.unbind(-1)
     blocked = (row < 0) | (row >= height) | (col < 0) | (col >= width)
     if walls is not None:

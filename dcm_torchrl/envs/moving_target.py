@@ -227,8 +227,11 @@ class MovingTargetEnv(MultiRobotGridEnv):
         position, target, holding = state["position"], state["target"], state["waiting"]
         G = self.grid_size
         if self.observation_mode == "relative":
-            offset = target.unsqueeze(1) - position + (G - 1)  # [B, n, 2] in [0, 2G-2]
-            index = offset[..., 0] * (2 * G - 1) + offset[..., 1]
+            # (d_row + G - 1) * (2G - 1) + d_col + G - 1, per coordinate on [B, n] (see
+            # grid.same_cell: a broadcast last dim of 2 is the slow way on a CPU)
+            d_row = target[:, 0:1] - position[..., 0]  # [B, n]
+            d_col = target[:, 1:2] - position[..., 1]  # [B, n]
+            index = d_row.mul_(2 * G - 1).add_(d_col).add_((G - 1) * (2 * G))
         else:
             own = grid.cell_index(position, G)  # [B, n]
             index = own * (G * G) + grid.cell_index(target, G).unsqueeze(-1)
