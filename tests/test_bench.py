@@ -947,3 +947,18 @@ def test_sweep_case_times_the_grid_as_one_process_against_single_runs(tmp_path):
     assert "### A sweep as one batched run" in run["md"]
     assert f"**{sweep['speedup']:.1f}x**" in run["md"]
     assert run["data"]["results"] == []  # --sweep-only: nothing else timed
+
+
+# ------------------------------------------------------------------ scripts/ab.py
+def test_ab_refuses_a_path_that_is_not_a_checkout(tmp_path, capsys):
+    """The interleaved A/B names the side whose path holds no package."""
+    with pytest.raises(SystemExit):
+        _load_script("ab").main(["--before", str(tmp_path), "--after", str(ROOT)])
+    assert f"--before {str(tmp_path)!r} is not a checkout" in capsys.readouterr().err
+
+
+def test_ab_measures_the_checkout_it_is_given(tmp_path):
+    """A child that imports the package from elsewhere than its checkout stops, so a stale
+    install cannot be timed in place of the code under test."""
+    with pytest.raises(SystemExit, match="not the checkout"):
+        _load_script("ab").measure(str(tmp_path))
