@@ -72,12 +72,16 @@ class DeviceValue:
     """A float that a compiled graph reads as a 0-dim float64 device tensor, set from the host.
 
     float64, so that it rounds to a float32 operand exactly as a Python float does (and to a
-    float64 one not at all). Setting the value it already has writes nothing.
+    float64 one not at all). Setting the value it already has writes nothing. ``value_at``
+    (a callable step -> float, e.g. a schedule) is what :meth:`set_step` follows; without it
+    the value stays where it is set. :class:`RunValues` has the same interface, one value per
+    run, so a user reads and moves either without asking which it holds.
     """
 
-    def __init__(self, value: float, device: torch.device | str):
+    def __init__(self, value: float, device: torch.device | str, value_at=None):
         self.tensor = torch.zeros((), dtype=torch.float64, device=device)
         self.host: float | None = None
+        self.value_at = value_at
         self.set(value)
 
     def set(self, value: float) -> None:
@@ -85,6 +89,15 @@ class DeviceValue:
         if value != self.host:
             self.host = value
             self.tensor.fill_(value)
+
+    def set_step(self, step: int) -> None:
+        if self.value_at is not None:
+            self.set(self.value_at(step))
+
+    def rows(self, K: int, trailing: int = 0) -> torch.Tensor:
+        """The 0-dim tensor, whatever ``K``: it broadcasts against any batch (and, 0-dim, never
+        promotes a float32 operand to float64)."""
+        return self.tensor
 
 
 class RunValues:
@@ -106,9 +119,10 @@ class RunValues:
             self.host = values
             self.tensor.copy_(torch.tensor(values, dtype=self.tensor.dtype))
 
-    def rows(self, K: int) -> torch.Tensor:
-        """``[K]``: each row's run's value."""
-        return self.tensor.repeat_interleave(K // self.tensor.numel())
+    def rows(self, K: int, trailing: int = 0) -> torch.Tensor:
+        """``[K]`` (with ``trailing`` dims of 1): each row's run's value."""
+        per_row = self.tensor.repeat_interleave(K // self.tensor.numel())  # [K]
+        return per_row.view(K, *([1] * trailing))
 
 
 def opaque_when_compiled(

@@ -227,8 +227,9 @@ class _ActionSelector(TensorDictModuleBase):
         self.rng = CounterRNG(torch.zeros(0, dtype=torch.int64, device=self.device))
         # Sampling reads the device tensor, so that a compiled step sees every new value of a
         # schedule without recompiling (dcm_torchrl.compiled); users read the host float.
-        self.value = DeviceValue(value if schedule is None else schedule(0), self.device)
-        self.schedule = schedule
+        self.value = DeviceValue(
+            value if schedule is None else schedule(0), self.device, value_at=schedule
+        )
         # Greedy mode's tie-breaking: the same seeds, a stream and a counter of its own, so that
         # acting greedily never moves the exploration stream (nor a checkpoint's clock).
         self.greedy = RandomTies(self.seeds, self.device)
@@ -256,10 +257,7 @@ class _ActionSelector(TensorDictModuleBase):
 
     def set_step(self, step: int) -> None:
         """Moves the exploration parameter along its schedule (called once per training step)."""
-        if isinstance(self.value, RunValues):
-            self.value.set_step(step)
-        elif self.schedule is not None:
-            self.value.set(self.schedule(step))
+        self.value.set_step(step)
 
     def set_run_values(self, schedules: list[Schedule]) -> None:
         """Gives each independent run its own exploration schedule (a grid,
@@ -267,13 +265,10 @@ class _ActionSelector(TensorDictModuleBase):
         if len(schedules) != len(self.seeds):
             raise ValueError(f"{len(schedules)} schedules for {len(self.seeds)} runs")
         self.value = RunValues(schedules, self.device)
-        self.schedule = None
 
     def _value(self, q: torch.Tensor) -> torch.Tensor:
         """The exploration value for ``q [K, ..., A]``: 0-dim, or ``[K]`` per row (a grid)."""
-        if isinstance(self.value, RunValues):
-            return self.value.rows(_rows(q).shape[0])
-        return self.value.tensor
+        return self.value.rows(_rows(q).shape[0])
 
     def select(self, q: torch.Tensor) -> torch.Tensor:
         """Actions ``[*B, n]`` for action values ``[*B, n, A]``: greedy (ties broken at random,

@@ -65,8 +65,14 @@ class TabularQUpdate:
         self.table = table
         self.alpha = float(alpha)
         self.beta = None if beta is None else float(beta)
-        self.schedule = schedule
-        self._scale = DeviceValue(1.0, table.table.device) if schedule is not None else None
+        # alpha_t / alpha, 1 until the first set_step (the schedule starts at alpha)
+        self._scale = (
+            DeviceValue(
+                1.0, table.table.device, value_at=lambda step, a=self.alpha: schedule(step) / a
+            )
+            if schedule is not None
+            else None
+        )
         # Scratch buffers in the table's dtype (a float64 table must not meet float32 counts),
         # table-sized, so not allocated when no entry can repeat (one env per run).
         self._counts = self._sums = None
@@ -104,7 +110,6 @@ class TabularQUpdate:
         )
         if hysteretic and self._counts is not None and self._sums.numel() == 0:
             self._allocate_scratch()  # hysteresis sums the TD errors per entry
-        self.schedule = None
         self._scale = None
         if any(sch is not None for sch in schedules):  # alpha_t / alpha per run, as one run's
             scales = [
@@ -115,10 +120,8 @@ class TabularQUpdate:
 
     def set_step(self, step: int) -> None:
         """Moves the step size along its schedule (once per training step)."""
-        if isinstance(self._scale, RunValues):
+        if self._scale is not None:
             self._scale.set_step(step)
-        elif self.schedule is not None:
-            self._scale.set(self.schedule(step) / self.alpha)
 
     @property
     def current_alpha(self) -> float:
@@ -145,10 +148,8 @@ class TabularQUpdate:
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
-        if isinstance(self._scale, RunValues):  # a grid: each row's run's alpha_t / alpha
-            delta = delta * self._scale.rows(delta.shape[0]).unsqueeze(-1)  # [B, 1], delta's dtype
-        elif self._scale is not None:  # alpha_t / alpha
-            delta = delta * self._scale.tensor  # a 0-dim float64: the product stays in delta.dtype
+        if self._scale is not None:  # alpha_t / alpha: 0-dim float64, or a grid's [B, 1] rows
+            delta = delta * self._scale.rows(delta.shape[0], trailing=1)  # in delta's dtype
         weight = update.reshape(-1).to(delta.dtype)  # [B*n] 1 for updated samples
         samples = (index.reshape(-1), q_taken.reshape(-1), delta.reshape(-1), weight)  # [B*n]
         if t.observation.shape[0] == self.table.n_runs:  # one env per run: no entry repeats
