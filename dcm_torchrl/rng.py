@@ -114,8 +114,8 @@ class CounterRNG:
     def advance(self, steps: int = 1) -> None:
         self.clock.advance(steps)
 
-    def _base(self, stream: int, counter: int | None) -> torch.Tensor:
-        """Per-key offset of (key, counter, stream), ``[K, 1]``.
+    def _base(self, stream: int, counter: int | None, rows=None) -> torch.Tensor:
+        """Per-key offset of (key, counter, stream), ``[K, 1]`` (``[len(rows), 1]``: those keys).
 
         Keys are already mixed and, in eager code, the salt is mixed on the host, so one xor
         suffices here; the single mix per element in :meth:`bits` then decorrelates everything
@@ -124,25 +124,32 @@ class CounterRNG:
         c = self.clock.value() if counter is None else int(counter)
         mix = mix32 if isinstance(c, torch.Tensor) else mix32_int  # in a graph: the clock tensor
         salt = mix(mix(c & MASK32) + (c >> 32) + stream * _GOLDEN)
-        return (self.keys ^ salt).unsqueeze(-1)  # [K, 1]
+        keys = self.keys if rows is None else self.keys.index_select(0, rows)
+        return (keys ^ salt).unsqueeze(-1)  # [K, 1]
 
-    def bits(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
-        """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``."""
+    def bits(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
+        """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``.
+
+        ``rows`` (``[k]`` int64 indices of keys): only those keys' draws, ``[k, *shape]``,
+        equal to ``bits(shape, stream, counter)[rows]`` (a draw depends on its key, not on
+        which other keys draw with it): what a partial reset draws for the few environments
+        that restart.
+        """
         shape = tuple(shape)
         size = 1
         for s in shape:
             size *= s
         element = torch.arange(size, dtype=torch.int64, device=self.device) * _GOLDEN  # [E]
-        return mix32(self._base(stream, counter) + element).view(-1, *shape)  # [K, *shape]
+        return mix32(self._base(stream, counter, rows) + element).view(-1, *shape)  # [K, *shape]
 
-    def uniform(self, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
+    def uniform(self, shape, stream: int = 0, counter: int | None = None, rows=None):
         """Floats in the open interval ``(0, 1)``, ``[K, *shape]`` float32."""
-        top = (self.bits(shape, stream, counter) >> 8).to(torch.float32)  # 24 bits
+        top = (self.bits(shape, stream, counter, rows) >> 8).to(torch.float32)  # 24 bits
         return (top + 0.5) * (1.0 / (1 << 24))
 
-    def randint(self, high, shape, stream: int = 0, counter: int | None = None) -> torch.Tensor:
+    def randint(self, high, shape, stream: int = 0, counter: int | None = None, rows=None):
         """Integers in ``[0, high)``, ``[K, *shape]`` int64 (``high``: int or broadcastable)."""
-        return (self.bits(shape, stream, counter) * high) >> 32
+        return (self.bits(shape, stream, counter, rows) * high) >> 32
 
     # ------------------------------------------------------------------ checkpointing
     def get_state(self) -> dict:

@@ -45,6 +45,55 @@ def test_lean_path_matches_torchrl_step_and_maybe_reset(name):
         assert torch.equal(t.truncated, out["next", "truncated"].squeeze(-1))
 
 
+class _SpawnWithoutRows(MovingTargetEnv):
+    """A task written before ``_spawn`` took ``rows``: it draws for every environment."""
+
+    def _spawn(self):
+        return super()._spawn()
+
+
+RESTART_ENVS = {
+    **ENVS,
+    "box_pushing_redraw": lambda seed: BoxPushingEnv(
+        n_robots=2, num_envs=8, layout=SMALL_MAP, max_steps=30, seed=seed, redraw_box=True
+    ),
+    "moving_target_features": lambda seed: MovingTargetEnv(
+        n_robots=3, num_envs=16, max_steps=20, seed=seed, encoding="features"
+    ),
+    "spawn_without_rows": lambda seed: _SpawnWithoutRows(
+        n_robots=3, num_envs=16, max_steps=20, seed=seed
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(RESTART_ENVS))
+def test_restarting_only_the_done_rows_equals_restarting_where_done(name, monkeypatch):
+    """Eager on a CPU a partial reset draws, writes and observes only the environments that
+    restart (``_spawn(rows)``); a compiled step or a GPU restarts "where done" over all of
+    them. Both give the same states and observations, step for step."""
+    from dcm_torchrl.envs import base
+
+    rows_env, where_env = RESTART_ENVS[name](4), RESTART_ENVS[name](4)
+    B, n, T = rows_env.num_envs, rows_env.n_robots, 200
+    actions = torch.randint(0, 4, (T, B, n), generator=torch.Generator().manual_seed(1))
+    rows_env.reset(), where_env.reset()
+    restarted = 0
+    for k in range(T):
+        t_rows = rows_env.step_tensors(actions[k])
+        t_where = where_env.step_tensors(actions[k])
+        done = t_rows.terminated | t_rows.truncated
+        assert torch.equal(done, t_where.terminated | t_where.truncated)
+        restarted += int(done.sum())
+        rows_env.reset_finished(done)
+        with monkeypatch.context() as m:  # what a graph or a GPU does
+            m.setattr(base, "host_read_is_free", lambda device: False)
+            where_env.reset_finished(done)
+        for key, value in where_env.state.items():
+            assert torch.equal(rows_env.state[key], value), (k, key)
+        assert torch.equal(rows_env.observation()[0], where_env.observation()[0])
+    assert 0 < restarted < T * B  # partial resets happened, and not only full ones
+
+
 @pytest.mark.parametrize("env_class", [MovingTargetEnv, BoxPushingEnv])
 def test_task_options_are_the_config_dataclass(env_class):
     """An env's options are its Config's fields, validated by it, given as keywords or as the

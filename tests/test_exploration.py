@@ -123,3 +123,27 @@ def test_greedy_random_ties_is_uniform_over_exactly_the_maxima(kind):
     joint = torch.bincount(pair[:, 0] * 4 + pair[:, 1], minlength=16).view(4, 4)
     assert joint.sum() == joint[1:3, 1:3].sum() == draws
     assert ((joint[1:3, 1:3] / draws - 0.25).abs() < 0.015).all(), joint
+
+
+def test_raising_tiny_exponents_changes_no_boltzmann_draw():
+    """Exponents below ``MIN_EXPONENT`` (denormal weights, slow on a CPU) are raised to it; no
+    draw changes, at the smallest and largest uniforms either, for Q values in the hundreds."""
+    from dcm_torchrl.modules.exploration import MIN_EXPONENT, _pick, boltzmann_sample
+    from dcm_torchrl.rng import CounterRNG, env_keys
+
+    gen = torch.Generator().manual_seed(3)
+    q = torch.randint(-300, 300, (4096, 8, 4), generator=gen).float()  # [K, n, A]
+    q[::7] = q[::7] * 0.31  # and values between the integers
+    q[::11, :, 1] = q[::11, :, 0]  # ties at the top
+    rng = CounterRNG(env_keys([0], 4096))
+    z = q / 1.0
+    unclamped = torch.exp(z - z.amax(-1, keepdim=True))  # [K, n, A], denormals and zeros
+    assert (unclamped < torch.finfo(torch.float32).tiny).float().mean() > 0.3
+    for counter in range(5):
+        rng.counter = counter
+        u = rng.uniform((8,))  # [K, n], what boltzmann_sample draws
+        assert torch.equal(boltzmann_sample(q, 1.0, rng), _pick(unclamped, u))
+    lowest, highest = torch.full((4096, 8), 2.0**-25), torch.full((4096, 8), 1 - 2.0**-25)
+    clamped = torch.exp((z - z.amax(-1, keepdim=True)).clamp_min(MIN_EXPONENT))
+    for u in (lowest, highest):
+        assert torch.equal(_pick(clamped, u), _pick(unclamped, u))

@@ -54,6 +54,18 @@ def test_keys_do_not_depend_on_the_batch():
     assert len(set(env_keys(list(range(100)), per_run=100).tolist())) == 10_000
 
 
+def test_draws_of_some_keys_are_those_rows_of_the_draw_of_all():
+    """``rows=`` draws only some keys (a partial reset's restarting environments), and
+    they are exactly the rows of the full draw, at any counter."""
+    rng = CounterRNG(env_keys([0, 1], per_run=50))
+    rng.advance(7)
+    rows = torch.tensor([99, 0, 42, 42, 3])
+    assert torch.equal(rng.bits((3, 2), 5, rows=rows), rng.bits((3, 2), 5)[rows])
+    assert torch.equal(rng.uniform((4,), 1, rows=rows), rng.uniform((4,), 1)[rows])
+    assert torch.equal(rng.randint(9, (), 2, counter=3, rows=rows), rng.randint(9, (), 2, 3)[rows])
+    assert rng.bits((2,), rows=rows[:0]).shape == (0, 2)
+
+
 def test_rng_state_round_trip():
     rng = CounterRNG(env_keys([3], per_run=4))
     rng.advance(5)

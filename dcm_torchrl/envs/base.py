@@ -35,6 +35,7 @@ describes what its picture shows (:meth:`scene`); :mod:`dcm_torchrl.render` draw
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import warnings
 from typing import Any, ClassVar
 
@@ -182,6 +183,7 @@ class MultiRobotGridEnv(EnvBase):
         self.run_seeds = list(range(n_runs))
         self.rng = CounterRNG(env_keys(self.run_seeds, self.envs_per_run, device=self.device))
         self.move_table = grid.deltas(self.device)
+        self._spawn_takes_rows = "rows" in inspect.signature(self._spawn).parameters
         self._state: State | None = None
         self._obs: torch.Tensor | None = None  # [B, n] (or [B, n, F]) observation, encoded
         self._make_specs()
@@ -221,13 +223,24 @@ class MultiRobotGridEnv(EnvBase):
         raise NotImplementedError(f"{cls.__name__} has no feature encoding")
 
     # ------------------------------------------------------------------ task hooks
-    def _spawn(self) -> State:
+    def _spawn(self, rows: torch.Tensor | None = None) -> State:
         """A fresh start state for every environment (drawn from ``self.rng`` at its clock).
 
         Must contain ``"position"`` ``[B, n, 2]`` and ``"waiting"`` ``[B, n]``; ``"step_count"``
         is added here.
+
+        ``rows`` (optional in a subclass): ``[K]`` indices of the environments that restart;
+        then the start states of just those, ``[K, ...]``, equal to rows ``rows`` of the full
+        draw (``self.rng.bits(shape, stream, rows=rows)`` draws exactly that; see
+        :meth:`spawn_size`). Why: eager on a CPU, a partial reset then draws, writes and
+        observes the few environments that restart instead of all ``B``. A subclass whose
+        ``_spawn`` takes no ``rows`` still works: its full draw is indexed.
         """
         raise NotImplementedError
+
+    def spawn_size(self, rows: torch.Tensor | None) -> int:
+        """How many environments a :meth:`_spawn` of ``rows`` makes (``B`` for None)."""
+        return self.num_envs if rows is None else rows.numel()
 
     def _advance(
         self, state: State, action: torch.Tensor
@@ -327,9 +340,15 @@ class MultiRobotGridEnv(EnvBase):
         return self._observe(state) if self.encoding == "index" else self._features(state)
 
     # ------------------------------------------------------------------ shared state machine
-    def _fresh_state(self) -> State:
-        state = self._spawn()
-        state["step_count"] = torch.zeros(self.num_envs, dtype=torch.int64, device=self.device)
+    def _fresh_state(self, rows: torch.Tensor | None = None) -> State:
+        if rows is None:
+            state = self._spawn()
+        elif self._spawn_takes_rows:
+            state = self._spawn(rows)
+        else:  # a task written without rows: draw for every environment, keep the rows
+            state = {k: v.index_select(0, rows) for k, v in self._spawn().items()}
+        size = self.spawn_size(rows)
+        state["step_count"] = torch.zeros(size, dtype=torch.int64, device=self.device)
         return state
 
     def _transition(self, action: torch.Tensor) -> Transition:
@@ -373,6 +392,15 @@ class MultiRobotGridEnv(EnvBase):
         give the same episodes. A full reset then moves the clock on, so that two full resets in
         a row start different episodes.
         """
+        if mask is not None and self._state is not None and host_read_is_free(self.device):
+            # Eager on a CPU the restarting rows are known for free: draw, write and observe
+            # only those (the same numbers as below, row for row).
+            rows = mask.nonzero().squeeze(-1)  # [K]
+            spawn = self._fresh_state(rows)
+            observation = self._current_observation()
+            self._state = {k: v.index_copy(0, rows, spawn[k]) for k, v in self._state.items()}
+            self._obs = observation.index_copy(0, rows, self._encode(spawn))
+            return
         spawn = self._fresh_state()
         if mask is None or self._state is None:
             self._state = spawn

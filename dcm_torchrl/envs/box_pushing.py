@@ -198,8 +198,8 @@ class BoxPushingEnv(MultiRobotGridEnv):
         """``[R]`` -> ``[B]``: each run's value for all of its environments."""
         return home.repeat_interleave(self.envs_per_run)
 
-    def _spawn(self) -> State:
-        B, n, dev = self.num_envs, self.n_robots, self.device
+    def _spawn(self, rows: torch.Tensor | None = None) -> State:
+        n, dev = self.n_robots, self.device
         if self.redraw_box:
             home = self._draw_box_cells()  # [B]
         elif self._fixed_home is not None and (self._draw_home or self._state is None):
@@ -211,6 +211,9 @@ class BoxPushingEnv(MultiRobotGridEnv):
             self._draw_home = False
         else:
             home = self._state["box_home"]
+        if rows is not None:  # the box cells are [B] whichever way they come: keep the rows
+            home = home.index_select(0, rows)
+        B = self.spawn_size(rows)
         return {
             "position": self.start_position.expand(B, n, 2).clone(),  # [B, n, 2] everyone on S
             "box": grid.cell_position(home, self.width),  # [B, 2]

@@ -139,10 +139,10 @@ class MovingTargetEnv(MultiRobotGridEnv):
         row, col = state["target"][env_index].tolist()
         return {"items": (SceneItem("target", "T", (row, col), shape="bullseye"),)}
 
-    def _spawn(self) -> State:
-        B, n, C, dev = self.num_envs, self.n_robots, self.grid_size**2, self.device
+    def _spawn(self, rows: torch.Tensor | None = None) -> State:
+        B, n, C, dev = self.spawn_size(rows), self.n_robots, self.grid_size**2, self.device
         # One draw per env: element 0 places the target, elements 1..n the robots.
-        bits = self.rng.bits((n + 1,), self.STREAM_SPAWN)  # [B, n + 1]
+        bits = self.rng.bits((n + 1,), self.STREAM_SPAWN, rows=rows)  # [B, n + 1]
         target = (bits[:, 0] * C) >> 32  # [B] uniform over the cells
         robots = (bits[:, 1:] * (C - 1)) >> 32  # [B, n] uniform over the other cells
         robots = robots + (robots >= target.unsqueeze(-1)).long()  # skip the target's cell

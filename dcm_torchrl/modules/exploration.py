@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-from dcm_torchrl.compiled import DeviceValue, RunValues
+from dcm_torchrl.compiled import DeviceValue, RunValues, tracing
 from dcm_torchrl.rng import CounterRNG, env_keys
 
 Random = CounterRNG | torch.Generator
@@ -41,15 +41,35 @@ def _uniform(shape, generator: Random, device, stream: int = 0) -> torch.Tensor:
     return generator.uniform(shape[1:], stream)  # [K, *rest], K = shape[0]
 
 
+def _cumsum(weights: torch.Tensor) -> torch.Tensor:
+    """``weights.cumsum(-1)``, bit for bit. ATen's CPU cumsum of float32 adds in float64 and
+    rounds each partial sum; a graph cannot fuse that op (inductor calls ATen for it, which
+    splits the fused step in two), so inside one the same float64 sums are written out."""
+    if not tracing():
+        return weights.cumsum(-1)
+    wide = weights.double()
+    partial, sums = wide[..., 0], [weights[..., 0]]
+    for i in range(1, weights.shape[-1]):
+        partial = partial + wide[..., i]
+        sums.append(partial.to(weights.dtype))
+    return torch.stack(sums, -1)
+
+
 def _pick(weights: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Index ``i`` with ``cumsum(w)[i-1] <= u * sum(w) < cumsum(w)[i]`` along the last dim.
 
     ``weights [*B, A]`` non-negative, ``u [*B]`` in ``(0, 1)``: a draw with probability
-    ``w_i / sum(w)``; the clamp guards against ``u * sum`` rounding past the last cumsum.
+    ``w_i / sum(w)``. The count runs over the first ``A - 1`` partial sums only, so that
+    ``u * sum`` rounding up to the total still gives ``A - 1``; and it is a sum of ``A - 1``
+    comparisons on ``[*B]`` rather than a reduction over a last dim of ``A`` (a broadcast
+    last dim of 4 is the slow way on a CPU).
     """
-    cum = weights.cumsum(-1)  # [*B, A]
-    index = (cum <= (u * cum[..., -1]).unsqueeze(-1)).sum(-1)  # [*B]
-    return index.clamp_max(weights.shape[-1] - 1)
+    cum = _cumsum(weights)  # [*B, A]
+    x = u * cum[..., -1]  # [*B]
+    index = torch.zeros_like(x, dtype=torch.int64)  # [*B]
+    for i in range(weights.shape[-1] - 1):
+        index += cum[..., i] <= x
+    return index
 
 
 def _rows(q: torch.Tensor) -> torch.Tensor:
@@ -65,12 +85,21 @@ def _per_row(x, q: torch.Tensor):
     return x
 
 
+#: The smallest exponent the Boltzmann weights use: ``exp(-87)`` is the last float32 power of
+#: e above the denormals. A CPU computes a denormal ``exp`` 10-20x slower (Q values in the
+#: hundreds put most exponents there: it was a tenth of a training step), and a weight this
+#: small cannot change a draw: the largest weight is exactly 1 and a uniform is at least
+#: ``2**-25``, so the partial sums that a weight below ``e**-87`` joins compare the same.
+MIN_EXPONENT = -87.0
+
+
 def boltzmann_sample(
     q: torch.Tensor, temperature: float | torch.Tensor, generator: Random, stream: int = 0
 ) -> torch.Tensor:
     """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim.
 
-    The weights are ``exp(Q/T - max Q/T)``: the maximum is subtracted before exponentiating, so
+    The weights are ``exp(Q/T - max Q/T)`` (exponents below :data:`MIN_EXPONENT` raised to
+    it): the maximum is subtracted before exponentiating, so
     Q values in the hundreds (``exp(180)`` overflows float32) are fine, and they are not
     normalised, because the inverse CDF (:func:`_pick`) scales the uniform by their total
     anyway. (ATen's softmax over a last dim of 4 actions is several times slower than these
@@ -78,7 +107,8 @@ def boltzmann_sample(
     """
     rows = _rows(q)
     z = rows / _per_row(temperature, rows)  # [*B, A]
-    weights = torch.exp(z - z.amax(-1, keepdim=True))  # [*B, A] in (0, 1], the max at 1
+    exponent = (z - z.amax(-1, keepdim=True)).clamp_min_(MIN_EXPONENT)  # [*B, A] <= 0
+    weights = torch.exp(exponent)  # [*B, A] in (0, 1], the max at 1
     u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
     return _pick(weights, u).view(q.shape[:-1])
 
