@@ -145,8 +145,19 @@ def opaque_when_compiled(
     return call
 
 
+#: Inductor options of every compiled step. ``cpp.vec_isa_ok=False``: scalar C++ on a CPU
+#: (GPU kernels are Triton's and ignore it). Inductor vectorises a loop's innermost dim, and
+#: here that dim is a robot's 2 coordinates, its 4 actions or the 8 robots of an environment,
+#: so a 16-lane AVX-512 loop runs mostly masked lanes: the scalar step is about 1.35x faster
+#: at ``B = 16384, n = 8`` (1.2x for 1024 runs of one environment) and compiles in half the
+#: time (docs/performance.md). The numbers are the same, which ``tests/test_compile.py``
+#: checks bit for bit against the eager step.
+COMPILE_OPTIONS = {"cpp.vec_isa_ok": False}
+
+
 def compile_step(step: Callable, code_owner: Callable) -> Callable:
-    """``torch.compile(step, fullgraph=True, dynamic=False)``, with a fresh recompile budget.
+    """``torch.compile(step, fullgraph=True, dynamic=False)``, with a fresh recompile budget
+    and :data:`COMPILE_OPTIONS`.
 
     Every Trainer shares the code object of its step (``code_owner``, the function behind the
     bound method), and Dynamo allows one code object only 8 compiled versions; resetting this
@@ -156,4 +167,4 @@ def compile_step(step: Callable, code_owner: Callable) -> Callable:
     one code object: an older Trainer still in use compiles its version again, once.
     """
     torch._dynamo.reset_code(code_owner.__code__)
-    return torch.compile(step, fullgraph=True, dynamic=False)
+    return torch.compile(step, fullgraph=True, dynamic=False, options=COMPILE_OPTIONS)

@@ -101,41 +101,64 @@ class TrainingMetrics:
 
     def pop_window(self, steps: int) -> list[dict[str, float]]:
         """Averages over the ``steps`` joint steps recorded since the last call, per run, then
-        starts a new window."""
-        R = self.n_runs
+        starts a new window.
+
+        Every number is computed for all runs at once, in float64 on ``[R]`` columns, and read
+        back in one transfer: with 1024 runs a window is one table, not 1024 loops of Python
+        arithmetic. Sums over robots are taken one robot at a time, left to right, as a Python
+        ``sum`` would, so each run's numbers are those it logs alone.
+        """
+        R, n = self.n_runs, self.n_agents
+        steps = max(steps, 1)
         episode = self._episode_sums.double().view(R, -1, 4)  # [R, E, 4]
         envs_per_run = episode.shape[1]
-        episode = episode.sum(1).tolist()  # [R][4]
+        successes, episodes, return_sum, length_sum = episode.sum(1).unbind(-1)  # [R] each
         dq = self._dq.double()
-        dq = dq.view(*dq.shape[:2], R, -1, dq.shape[-1]).sum(3)  # [3, G, R, n]
-        dq = dq.permute(2, 0, 1, 3).tolist()  # [R][3][G][n]
-        steps = max(steps, 1)
+        dq = dq.view(*dq.shape[:2], R, -1, n).sum(3)  # [3, G, R, n]
+        keys = [success_metric(self.success_name), "episodes", "episode_return", "episode_length"]
+        columns = [
+            1000.0 * successes / (steps * envs_per_run),  # per_1000_steps, run by run
+            episodes,
+            return_sum / episodes,
+            length_sum / episodes,
+        ]
+        for g, prefix in enumerate(("", *(f"{p}/" for p in self.phase_names))):
+            dq_sum, dq_abs_sum, entries = dq[:, g]  # [R, n] each
+            # No update in a window is no data (NaN), not a dQ of zero: a phase that is never
+            # reached must not look converged.
+            total = _robot_sum(entries)  # [R]
+            keys += [f"{prefix}dq_mean", f"{prefix}dq_abs_mean", f"{prefix}updates_per_step"]
+            columns += [
+                _ratios(_robot_sum(dq_sum), total),
+                _ratios(_robot_sum(dq_abs_sum), total),
+                total / steps,
+            ]
+            for i in range(n):
+                keys += [f"{prefix}robot_{i}/dq_mean", f"{prefix}robot_{i}/dq_abs_mean"]
+                columns += [
+                    _ratios(dq_sum[:, i], entries[:, i]),
+                    _ratios(dq_abs_sum[:, i], entries[:, i]),
+                ]
+        table = torch.stack(columns, -1).tolist()  # [R][keys]
         windows = []
-        for r in range(R):
-            successes, episodes, return_sum, length_sum = episode[r]
-            dq_sum, dq_abs_sum, entries = dq[r]  # [G][n] each
-            out = {
-                success_metric(self.success_name): per_1000_steps(successes, steps, envs_per_run),
-                "episodes": episodes,
-            }
-            if episodes > 0:
-                out["episode_return"] = return_sum / episodes
-                out["episode_length"] = length_sum / episodes
-            for g, prefix in enumerate(("", *(f"{p}/" for p in self.phase_names))):
-                # No update in a window is no data (NaN), not a dQ of zero: a phase that is
-                # never reached must not look converged.
-                total = sum(entries[g])
-                out[f"{prefix}dq_mean"] = _ratio(sum(dq_sum[g]), total)
-                out[f"{prefix}dq_abs_mean"] = _ratio(sum(dq_abs_sum[g]), total)
-                out[f"{prefix}updates_per_step"] = total / steps
-                for i in range(self.n_agents):
-                    out[f"{prefix}robot_{i}/dq_mean"] = _ratio(dq_sum[g][i], entries[g][i])
-                    out[f"{prefix}robot_{i}/dq_abs_mean"] = _ratio(dq_abs_sum[g][i], entries[g][i])
+        for row in table:
+            out = dict(zip(keys, row, strict=True))
+            if row[1] <= 0:  # no episode ended: no return or length (not NaN)
+                del out["episode_return"], out["episode_length"]
             windows.append(out)
         self._episode_sums.zero_()
         self._dq.zero_()
         return windows
 
 
-def _ratio(total: float, count: float) -> float:
-    return total / count if count > 0 else float("nan")
+def _robot_sum(x: torch.Tensor) -> torch.Tensor:
+    """``[R, n] -> [R]``, added left to right (0 + x_0 + x_1 + ...), as Python's ``sum``."""
+    total = torch.zeros_like(x[:, 0])
+    for i in range(x.shape[1]):
+        total = total + x[:, i]
+    return total
+
+
+def _ratios(total: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """``total / count`` where ``count > 0``, else NaN."""
+    return torch.where(count > 0, total / count, torch.nan)
