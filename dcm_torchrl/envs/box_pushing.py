@@ -233,7 +233,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         position = torch.where(searching.unsqueeze(-1), moved, position)
         search_reward = torch.where(bumped, self.bump_reward, self.step_reward)
         now_found = searching & grid.same_cell(position, box.unsqueeze(1))  # [B, n]
-        search_reward = (search_reward + self.find_reward * now_found).masked_fill(~searching, 0.0)
+        search_reward = torch.where(searching, search_reward + self.find_reward * now_found, 0.0)
         found = found | now_found
 
         # Push phase: the box moves only if every robot chose the same direction.
@@ -306,7 +306,7 @@ class BoxPushingEnv(MultiRobotGridEnv):
         own = grid.cell_index(state["position"], self.width)  # [B, n] search states
         push = (self.n_cells + grid.cell_index(state["box"], self.width)).unsqueeze(-1)  # [B, 1]
         index = torch.where(state["found"].all(-1, keepdim=True), push, own)
-        return index.masked_fill(state["waiting"], self.waiting_state)  # [B, n]
+        return torch.where(state["waiting"], self.waiting_state, index)  # [B, n]
 
     # ------------------------------------------------------------------ phases and references
     def phase_of(self, observation: torch.Tensor) -> torch.Tensor:

@@ -157,10 +157,11 @@ class MovingTargetEnv(MultiRobotGridEnv):
         position, target, holding = state["position"], state["target"], state["waiting"]
 
         # 1. searching robots move; holders stay put (their action is "stay") and earn nothing.
-        action = action.masked_fill(holding, grid.STAY)  # [B, n]
+        # torch.where, not masked_fill: on a CPU its kernel takes about 1.6x as long
+        action = torch.where(holding, grid.STAY, action)  # [B, n]
         position, bumped = grid.move(position, action, self.move_table, G, G)  # [B, n, 2], [B, n]
         reward = torch.where(bumped, self.bump_reward, self.step_reward)  # [B, n]
-        reward = reward.masked_fill(holding, 0.0)
+        reward = torch.where(holding, 0.0, reward)
 
         # 2. robots that stepped onto the target grab it.
         grabbed = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
@@ -235,4 +236,4 @@ class MovingTargetEnv(MultiRobotGridEnv):
         else:
             own = grid.cell_index(position, G)  # [B, n]
             index = own * (G * G) + grid.cell_index(target, G).unsqueeze(-1)
-        return index.masked_fill(holding, self.holding_state)  # [B, n]
+        return torch.where(holding, self.holding_state, index)  # [B, n]
