@@ -143,7 +143,7 @@ class TrainingMetrics:
         windows = []
         for row in table:
             out = dict(zip(keys, row, strict=True))
-            if row[1] <= 0:  # no episode ended: no return or length (not NaN)
+            if out["episodes"] <= 0:  # no episode ended: no return or length (not NaN)
                 del out["episode_return"], out["episode_length"]
             windows.append(out)
         self._episode_sums.zero_()
