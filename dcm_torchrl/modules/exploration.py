@@ -64,10 +64,13 @@ def _pick(weights: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     comparisons on ``[*B]`` rather than a reduction over a last dim of ``A`` (a broadcast
     last dim of 4 is the slow way on a CPU).
     """
+    A = weights.shape[-1]
     cum = _cumsum(weights)  # [*B, A]
     x = u * cum[..., -1]  # [*B]
-    index = torch.zeros_like(x, dtype=torch.int64)  # [*B]
-    for i in range(weights.shape[-1] - 1):
+    if A == 1:
+        return torch.zeros_like(x, dtype=torch.int64)
+    index = (cum[..., 0] <= x).long()  # [*B]
+    for i in range(1, A - 1):
         index += cum[..., i] <= x
     return index
 
