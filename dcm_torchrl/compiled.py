@@ -149,7 +149,7 @@ def opaque_when_compiled(
 #: (GPU kernels are Triton's and ignore it). Inductor vectorises a loop's innermost dim, and
 #: here that dim is a robot's 2 coordinates, its 4 actions or the 8 robots of an environment,
 #: so a 16-lane AVX-512 loop runs mostly masked lanes: the scalar step is about 1.35x faster
-#: at ``B = 16384, n = 8`` (1.2x for 1024 runs of one environment) and compiles in half the
+#: at ``B = 16384, n = 8`` (1.15x for 1024 runs of one environment) and compiles in half the
 #: time (docs/performance.md). The numbers are the same, which ``tests/test_compile.py``
 #: checks bit for bit against the eager step.
 COMPILE_OPTIONS = {"cpp.vec_isa_ok": False}

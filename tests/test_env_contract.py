@@ -46,7 +46,7 @@ def test_lean_path_matches_torchrl_step_and_maybe_reset(name):
 
 
 class _SpawnWithoutRows(MovingTargetEnv):
-    """A task written before ``_spawn`` took ``rows``: it draws for every environment."""
+    """A task written before ``_spawn`` took ``rows``: it keeps the reset of every row."""
 
     def _spawn(self):
         return super()._spawn()
@@ -74,6 +74,7 @@ def test_restarting_only_the_done_rows_equals_restarting_where_done(name, monkey
     from dcm_torchrl.envs import base
 
     rows_env, where_env = RESTART_ENVS[name](4), RESTART_ENVS[name](4)
+    assert rows_env._spawn_takes_rows == (name != "spawn_without_rows")
     B, n, T = rows_env.num_envs, rows_env.n_robots, 200
     actions = torch.randint(0, 4, (T, B, n), generator=torch.Generator().manual_seed(1))
     rows_env.reset(), where_env.reset()

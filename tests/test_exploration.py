@@ -125,10 +125,19 @@ def test_greedy_random_ties_is_uniform_over_exactly_the_maxima(kind):
     assert ((joint[1:3, 1:3] / draws - 0.25).abs() < 0.015).all(), joint
 
 
+def _unclamped_boltzmann_pick(q: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The sampler as it was written before the exponent clamp and the A - 1 comparisons:
+    ``exp(z - max z)``, ATen's cumsum, a count over the last dim, clamped (T = 1)."""
+    weights = torch.exp(q - q.amax(-1, keepdim=True))
+    cum = weights.cumsum(-1)
+    return (cum <= (u * cum[..., -1]).unsqueeze(-1)).sum(-1).clamp_max(q.shape[-1] - 1)
+
+
 def test_raising_tiny_exponents_changes_no_boltzmann_draw():
-    """Exponents below ``MIN_EXPONENT`` (denormal weights, slow on a CPU) are raised to it; no
-    draw changes, at the smallest and largest uniforms either, for Q values in the hundreds."""
-    from dcm_torchrl.modules.exploration import MIN_EXPONENT, _pick, boltzmann_sample
+    """With 4 actions, exponents below ``MIN_EXPONENT`` (denormal weights, slow on a CPU) are
+    raised to it; no draw changes against the unclamped sampler, at the smallest and largest
+    uniforms either, for Q values in the hundreds."""
+    from dcm_torchrl.modules.exploration import _pick, boltzmann_sample
     from dcm_torchrl.rng import CounterRNG, env_keys
 
     gen = torch.Generator().manual_seed(3)
@@ -136,14 +145,32 @@ def test_raising_tiny_exponents_changes_no_boltzmann_draw():
     q[::7] = q[::7] * 0.31  # and values between the integers
     q[::11, :, 1] = q[::11, :, 0]  # ties at the top
     rng = CounterRNG(env_keys([0], 4096))
-    z = q / 1.0
-    unclamped = torch.exp(z - z.amax(-1, keepdim=True))  # [K, n, A], denormals and zeros
-    assert (unclamped < torch.finfo(torch.float32).tiny).float().mean() > 0.3
+    tiny = torch.exp(q - q.amax(-1, keepdim=True)) < torch.finfo(torch.float32).tiny
+    assert tiny.float().mean() > 0.3  # denormal and zero weights are common here
     for counter in range(5):
         rng.counter = counter
         u = rng.uniform((8,))  # [K, n], what boltzmann_sample draws
-        assert torch.equal(boltzmann_sample(q, 1.0, rng), _pick(unclamped, u))
-    lowest, highest = torch.full((4096, 8), 2.0**-25), torch.full((4096, 8), 1 - 2.0**-25)
-    clamped = torch.exp((z - z.amax(-1, keepdim=True)).clamp_min(MIN_EXPONENT))
-    for u in (lowest, highest):
-        assert torch.equal(_pick(clamped, u), _pick(unclamped, u))
+        assert torch.equal(boltzmann_sample(q, 1.0, rng), _unclamped_boltzmann_pick(q, u))
+    z = q - q.amax(-1, keepdim=True)
+    clamped = torch.exp(z.clamp_min(-87.0))
+    for value in (2.0**-25, 1 - 2.0**-25, 1e-12):  # CounterRNG's extremes, a Generator's clamp
+        u = torch.full((4096, 8), value)
+        assert torch.equal(_pick(clamped, u), _unclamped_boltzmann_pick(q, u))
+
+
+def test_more_than_four_actions_keep_the_exact_exponents(monkeypatch):
+    """A constructed 6-action case where raising a tiny exponent changes the draw (the first
+    two weights sum to exactly 2**-74, and rounding ties carry the difference up): beyond
+    ``EXACT_CLAMP_ACTIONS`` the sampler keeps the exact exponents and draws as before."""
+    from dcm_torchrl.modules import exploration
+    from dcm_torchrl.modules.exploration import EXACT_CLAMP_ACTIONS, MIN_EXPONENT, _pick
+
+    q = torch.tensor([[-51.426483154296875, -53.371910095214844, -200.0, -14.55608081817627,
+                       -14.93079662322998, 0.0]])  # fmt: skip
+    u = torch.tensor([13.5 * 2**-24])
+    assert q.shape[-1] > EXACT_CLAMP_ACTIONS
+    raised = torch.exp((q - q.amax(-1, keepdim=True)).clamp_min(MIN_EXPONENT))
+    assert _pick(raised, u).item() != _unclamped_boltzmann_pick(q, u).item()  # the case is real
+    monkeypatch.setattr(exploration, "_uniform", lambda shape, *args, **kw: u.view(shape))
+    drawn = exploration.boltzmann_sample(q, 1.0, torch.Generator())
+    assert torch.equal(drawn, _unclamped_boltzmann_pick(q, u))

@@ -231,10 +231,12 @@ class MultiRobotGridEnv(EnvBase):
 
         ``rows`` (optional in a subclass): ``[K]`` indices of the environments that restart;
         then the start states of just those, ``[K, ...]``, equal to rows ``rows`` of the full
-        draw (``self.rng.bits(shape, stream, rows=rows)`` draws exactly that; see
-        :meth:`spawn_size`). Why: eager on a CPU, a partial reset then draws, writes and
-        observes the few environments that restart instead of all ``B``. A subclass whose
-        ``_spawn`` takes no ``rows`` still works: its full draw is indexed.
+        draw (``self.rng.bits(shape, stream, rows=rows)`` draws exactly that; a per-environment
+        ``[B]`` tensor is indexed by ``rows``; see :meth:`spawn_size`). Why: eager on a CPU, a
+        partial reset then draws, writes and observes the few environments that restart
+        instead of all ``B``, so a task that takes ``rows`` also promises that :meth:`_observe`
+        (and :meth:`_features`) work on a state of any number of rows. A subclass whose
+        ``_spawn`` takes no ``rows`` keeps the reset of every row, as before.
         """
         raise NotImplementedError
 
@@ -341,12 +343,7 @@ class MultiRobotGridEnv(EnvBase):
 
     # ------------------------------------------------------------------ shared state machine
     def _fresh_state(self, rows: torch.Tensor | None = None) -> State:
-        if rows is None:
-            state = self._spawn()
-        elif self._spawn_takes_rows:
-            state = self._spawn(rows)
-        else:  # a task written without rows: draw for every environment, keep the rows
-            state = {k: v.index_select(0, rows) for k, v in self._spawn().items()}
+        state = self._spawn() if rows is None else self._spawn(rows)
         size = self.spawn_size(rows)
         state["step_count"] = torch.zeros(size, dtype=torch.int64, device=self.device)
         return state
@@ -392,7 +389,8 @@ class MultiRobotGridEnv(EnvBase):
         give the same episodes. A full reset then moves the clock on, so that two full resets in
         a row start different episodes.
         """
-        if mask is not None and self._state is not None and host_read_is_free(self.device):
+        rows_known = self._spawn_takes_rows and host_read_is_free(self.device)
+        if mask is not None and self._state is not None and rows_known:
             # Eager on a CPU the restarting rows are known for free: draw, write and observe
             # only those (the same numbers as below, row for row).
             rows = mask.nonzero().squeeze(-1)  # [K]

@@ -43,9 +43,9 @@ def _uniform(shape, generator: Random, device, stream: int = 0) -> torch.Tensor:
 
 def _cumsum(weights: torch.Tensor) -> torch.Tensor:
     """``weights.cumsum(-1)``, bit for bit. ATen's CPU cumsum of float32 adds in float64 and
-    rounds each partial sum; a graph cannot fuse that op (inductor calls ATen for it, which
+    rounds each partial sum; a CPU graph cannot fuse that op (inductor calls ATen for it, which
     splits the fused step in two), so inside one the same float64 sums are written out."""
-    if not tracing():
+    if not tracing() or weights.device.type != "cpu":  # a GPU's cumsum adds in float32, fuses
         return weights.cumsum(-1)
     wide = weights.double()
     partial, sums = wide[..., 0], [weights[..., 0]]
@@ -88,12 +88,21 @@ def _per_row(x, q: torch.Tensor):
     return x
 
 
-#: The smallest exponent the Boltzmann weights use: ``exp(-87)`` is the last float32 power of
-#: e above the denormals. A CPU computes a denormal ``exp`` 10-20x slower (Q values in the
-#: hundreds put most exponents there: it was a tenth of a training step), and a weight this
-#: small cannot change a draw: the largest weight is exactly 1 and a uniform is at least
-#: ``2**-25``, so the partial sums that a weight below ``e**-87`` joins compare the same.
+#: The smallest exponent the Boltzmann weights use, with up to :data:`EXACT_CLAMP_ACTIONS`
+#: actions: ``exp(-87)`` is the last float32 power of e above the denormals, and a CPU computes
+#: a denormal ``exp`` 10-20x slower (Q values in the hundreds put most exponents there: it was
+#: a tenth of a training step).
 MIN_EXPONENT = -87.0
+
+#: Up to this many actions (the grid tasks have 4) raising the exponents changes no draw. A
+#: weight below ``e**-87`` (under ``2**-125``) moves a float64 partial sum only while the sum
+#: is below ``2**-72``, and by at most one unit in its last place; a compared partial sum near
+#: the scaled uniform (at least ``2**-40``, a ``torch.Generator``'s clamp) can only change if
+#: that unit is carried up through exact rounding ties, which takes a sum of earlier weights
+#: that is exactly a power of two and more weights after it than 4 actions leave (the largest
+#: weight is exactly 1). With 6 actions a constructed case does change (tests/test_exploration.py),
+#: so more actions keep the exact exponents.
+EXACT_CLAMP_ACTIONS = 4
 
 
 def boltzmann_sample(
@@ -102,7 +111,7 @@ def boltzmann_sample(
     """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim.
 
     The weights are ``exp(Q/T - max Q/T)`` (exponents below :data:`MIN_EXPONENT` raised to
-    it): the maximum is subtracted before exponentiating, so
+    it, where that changes no draw: :data:`EXACT_CLAMP_ACTIONS`): the maximum is subtracted before exponentiating, so
     Q values in the hundreds (``exp(180)`` overflows float32) are fine, and they are not
     normalised, because the inverse CDF (:func:`_pick`) scales the uniform by their total
     anyway. (ATen's softmax over a last dim of 4 actions is several times slower than these
@@ -110,7 +119,9 @@ def boltzmann_sample(
     """
     rows = _rows(q)
     z = rows / _per_row(temperature, rows)  # [*B, A]
-    exponent = (z - z.amax(-1, keepdim=True)).clamp_min_(MIN_EXPONENT)  # [*B, A] <= 0
+    exponent = z - z.amax(-1, keepdim=True)  # [*B, A] <= 0
+    if rows.shape[-1] <= EXACT_CLAMP_ACTIONS:
+        exponent.clamp_min_(MIN_EXPONENT)
     weights = torch.exp(exponent)  # [*B, A] in (0, 1], the max at 1
     u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
     return _pick(weights, u).view(q.shape[:-1])
