@@ -16,8 +16,9 @@ def success_metric(success_name: str) -> str:
     return f"{success_name}_per_1000_steps"
 
 
-def per_1000_steps(successes: float, steps: int, envs: int) -> float:
-    """Successes per 1000 steps of one environment: ``1000 * successes / (steps * envs)``."""
+def per_1000_steps(successes, steps: int, envs: int):
+    """Successes per 1000 steps of one environment: ``1000 * successes / (steps * envs)``
+    (a float, or a tensor of them: one per run)."""
     return 1000.0 * successes / (steps * envs)
 
 
@@ -117,7 +118,7 @@ class TrainingMetrics:
         dq = dq.view(*dq.shape[:2], R, -1, n).sum(3)  # [3, G, R, n]
         keys = [success_metric(self.success_name), "episodes", "episode_return", "episode_length"]
         columns = [
-            1000.0 * successes / (steps * envs_per_run),  # per_1000_steps, run by run
+            per_1000_steps(successes, steps, envs_per_run),  # [R]
             episodes,
             return_sum / episodes,
             length_sum / episodes,

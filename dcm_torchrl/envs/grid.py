@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import torch
 
+from dcm_torchrl.ops import take_rows
+
 #: Action meanings, in action-index order.
 ACTION_NAMES = ("up", "down", "left", "right")
 N_MOVES = len(ACTION_NAMES)
@@ -48,8 +50,7 @@ def move(
         ``(new_position [*B, 2], blocked [*B])``: ``blocked`` is True where the move would have
         left the grid or entered a wall (a "stay" is never blocked).
     """
-    delta = torch.index_select(move_table, 0, action.reshape(-1))  # [prod(*B), 2]
-    candidate = position + delta.view(position.shape)  # [*B, 2]
+    candidate = position + take_rows(move_table, action)  # [*B, 2]
     row, col = candidate.unbind(-1)
     blocked = (row < 0) | (row >= height) | (col < 0) | (col >= width)
     if walls is not None:

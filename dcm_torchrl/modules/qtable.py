@@ -6,6 +6,8 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from dcm_torchrl.ops import take_rows
+
 
 class QTable(nn.Module):
     """Robot i's table ``Q_i(s, a)`` for every robot, stored as one ``[n, S, A]`` tensor.
@@ -70,11 +72,7 @@ class QTable(nn.Module):
         return self.table.view(-1, self.n_actions)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        rows = self.rows(observation)  # [*B, n]
-        # index_select, not flat_rows()[rows]: the same rows, 3-5x faster on a CPU (advanced
-        # indexing goes through a general TensorIterator gather; this copies whole rows).
-        values = torch.index_select(self.flat_rows(), 0, rows.reshape(-1))  # [B * n, A]
-        return values.view(*rows.shape, self.n_actions)  # [*B, n, A]
+        return take_rows(self.flat_rows(), self.rows(observation))  # [*B, n, A]
 
     def run_tables(self) -> torch.Tensor:
         """The table as ``[R, n, S, A]`` (a view), whatever ``n_runs``."""

@@ -31,6 +31,7 @@ import torch
 
 from dcm_torchrl.compiled import DeviceValue, RunValues, opaque_when_compiled
 from dcm_torchrl.modules.qtable import QTable
+from dcm_torchrl.ops import take_rows
 from dcm_torchrl.transition import Transition
 
 
@@ -143,7 +144,7 @@ class TabularQUpdate:
         flat_table = self.table.table.data.view(-1)  # [R * n * S * A]
         rows = self.table.rows(t.observation)  # [B, n]
         index = rows * self.table.n_actions + t.action  # [B, n]
-        q_taken = _gather(flat_table, index)  # [B, n]
+        q_taken = take_rows(flat_table, index)  # [B, n]
         next_q = self.table(t.next_observation).detach()  # [B, n, A]
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
@@ -184,18 +185,18 @@ def _scatter_mean(
     ``weight / count(entry)``.
     """
     counts.index_add_(0, index, weight)
-    share = weight / _gather(counts, index).clamp_min(1.0)  # 1/count(entry) per updated sample
+    share = weight / take_rows(counts, index).clamp_min(1.0)  # 1/count(entry) per updated sample
     _clear(counts, index)
     mean_delta = None
     if beta is not None:  # the sign of the entry's mean TD error picks its rate
         sums.index_add_(0, index, delta * share)
-        mean_delta = _gather(sums, index)  # [N] the mean TD error of each sample's entry
+        mean_delta = take_rows(sums, index)  # [N] the mean TD error of each sample's entry
         _clear(sums, index)
     rate = _rate(mean_delta, delta, alpha, beta)
     flat_table.index_add_(0, index, rate * delta * share)
     # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
     # (1/count) counts every distinct entry once in the statistics.
-    return _gather(flat_table, index) - q_old, share
+    return take_rows(flat_table, index) - q_old, share
 
 
 def _step_unique(
@@ -217,12 +218,6 @@ def _step_unique(
     new = q_old + rate * delta * weight  # [N]
     flat_table.index_put_((index,), new)
     return new - q_old, weight
-
-
-def _gather(flat: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``flat[index]`` for a 1-D ``flat``, by ``index_select`` (about 2x faster on a CPU than
-    advanced indexing, which runs a general gather); ``index`` of any shape."""
-    return flat.index_select(0, index.reshape(-1)).view(index.shape)
 
 
 def _rate(mean_delta, delta: torch.Tensor, alpha, beta):
