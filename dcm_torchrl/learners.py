@@ -30,6 +30,7 @@ from torchrl.objectives import HardUpdate, SoftUpdate
 from dcm_torchrl.modules import QTable
 from dcm_torchrl.modules.exploration import _ActionSelector
 from dcm_torchrl.objectives import MultiRobotTDLoss, TabularQUpdate
+from dcm_torchrl.ops import take_rows
 from dcm_torchrl.rng import CounterRNG, env_keys
 from dcm_torchrl.transition import Transition
 
@@ -89,6 +90,11 @@ class Learner(nn.Module):
     def action_values(self, observation: torch.Tensor) -> torch.Tensor:
         """``Q_i(s_i, .)`` ``[B, n, A]`` for local states ``[B, n]``."""
         raise NotImplementedError
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """Exploration actions ``[B, n]`` for local states ``[B, n]``: the policy's sample of
+        :meth:`action_values`, as the trainer takes them every step."""
+        return self.policy.sample(self.action_values(observation))
 
     def set_step(self, step: int) -> None:
         """Moves every schedule (exploration; a step size) to training step ``step``."""
@@ -167,6 +173,17 @@ class TabularLearner(Learner):
 
     def action_values(self, observation: torch.Tensor) -> torch.Tensor:
         return self.q_table(observation)  # [B, n, A]
+
+    def act(self, observation: torch.Tensor) -> torch.Tensor:
+        """:meth:`Learner.act`, the same draws; when the batch has more samples than the table
+        has rows (16384 environments' robots against 362 states each), the policy's per-row
+        work is done on the table's rows instead (:meth:`~dcm_torchrl.modules.exploration.
+        _ActionSelector.sample_rows`)."""
+        rows = self.q_table.rows(observation)  # [B, n]
+        table = self.q_table.flat_rows().detach()  # [R * n * S, A]
+        if rows.numel() > table.shape[0]:
+            return self.policy.sample_rows(table, rows)
+        return self.policy.sample(take_rows(table, rows))  # [B, n, A] values sampled
 
     def set_step(self, step: int) -> None:
         super().set_step(step)

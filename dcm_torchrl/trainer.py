@@ -185,8 +185,7 @@ class Trainer:
         the exploration parameter) is a device tensor.
         """
         observation, _ = self.env.observation()  # [B, n]
-        q = self.learner.action_values(observation)  # [B, n, A]
-        action = self.learner.policy.sample(q)  # [B, n]
+        action = self.learner.act(observation)  # [B, n]
         t = self.env.step_tensors(action)
         stats = self.learner.step(t)  # dq, share [B, n]: the lean path of update
         self.metrics.record(t, stats, self.env.phase_of(t.observation))

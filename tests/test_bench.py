@@ -124,7 +124,9 @@ def compiled_run(tmp_path_factory):
         compiled.append(fn)
         return real_compile(fn, *args, **kwargs)
 
-    argv = ["--envs", "moving_target", "--batch", "4", "--robots", "2", *TINY, "--compile"]
+    # B = 400: 800 samples against the table's 724 rows, so the fused step takes the per-row
+    # paths of acting and bootstrapping (tests/test_compile.py compiles the same configuration)
+    argv = ["--envs", "moving_target", "--batch", "400", "--robots", "2", *TINY, "--compile"]
     graphs = torch._dynamo.utils.counters["stats"]
     before = graphs["unique_graphs"]
     with pytest.MonkeyPatch.context() as mp:
@@ -315,15 +317,15 @@ def test_compiled_level_is_timed_once_with_its_ratio(compiled_run):
     rows = _by_key(data)
     compiled = [r for r in data["results"] if r["level"] == COMPILED]
     assert [(r["impl"], r["env"], r["B"], r["n"]) for r in compiled] == [
-        ("package", "moving_target", 4, 2)
+        ("package", "moving_target", 400, 2)
     ]
     (c,) = compiled
-    assert c["agent_steps_per_s"] == pytest.approx(8 * c["iters"] / c["times_s"][0], rel=1e-12)
+    assert c["agent_steps_per_s"] == pytest.approx(800 * c["iters"] / c["times_s"][0], rel=1e-12)
     (q,) = [q for q in data["ratios"] if q["level"] == COMPILED]
     # The fused step does the work of `train`, so it is compared with the references' train.
-    raw = _rate(rows, "raw_torch", "moving_target", "train", 4, 2)
+    raw = _rate(rows, "raw_torch", "moving_target", "train", 400, 2)
     py = _rate(rows, "python", "moving_target", "train", 1, 2)
-    careful = _rate(rows, "careful", "moving_target", "train", 4, 2)
+    careful = _rate(rows, "careful", "moving_target", "train", 400, 2)
     assert q["vs_raw_torch"] == pytest.approx(c["agent_steps_per_s"] / raw, rel=1e-12)
     assert q["vs_careful"] == pytest.approx(c["agent_steps_per_s"] / careful, rel=1e-12)
     assert q["vs_python"] == pytest.approx(c["agent_steps_per_s"] / py, rel=1e-12)
@@ -333,7 +335,7 @@ def test_compiled_level_is_timed_once_with_its_ratio(compiled_run):
 def test_compiled_level_appears_in_the_tables(compiled_run):
     data, md = compiled_run["data"], compiled_run["md"]
     rows = _by_key(data)
-    c = rows[("package", "moving_target", COMPILED, 4, 2)]
+    c = rows[("package", "moving_target", COMPILED, 400, 2)]
     (q,) = [q for q in data["ratios"] if q["level"] == COMPILED]
     assert "`compiled`: the same with compile=true" in md
     assert "| B | n | raw train agent-steps/s | env | act | train | compiled |" in md

@@ -2,7 +2,7 @@
 
 The eager step is the reference. Each case compiles once (tens of seconds on a small CPU), so
 there are two: the shared learner with duplicate entries (the custom scatter op) on the moving
-target (the configuration the benchmark's test compiles too), and a grid (``grid.*``) of independent runs of one environment each (run offsets, the
+target, with more samples than table rows (the configuration the benchmark's test compiles too), and a grid (``grid.*``) of independent runs of one environment each (run offsets, the
 in-graph store, per-run epsilons and hysteresis rates) on box pushing with an annealed epsilon,
 which also checks that changing exploration values do not recompile.
 """
@@ -20,10 +20,11 @@ from dcm_torchrl.trainer import Trainer
 @pytest.mark.parametrize(
     "overrides",
     [
-        # the configuration tests/test_bench.py times compiled (B = 4, n = 2, the paper's
+        # the configuration tests/test_bench.py times compiled (B = 400, n = 2, the paper's
         # constant settings), so that with a cold inductor cache one of the two compiles
-        # is a cache hit
-        ["env=moving_target", "robots=2", "num_envs=4", "algo=dcm", "preset=paper"],
+        # is a cache hit; 800 samples against 724 table rows: the per-row paths of acting
+        # (Boltzmann's weights) and bootstrapping (V_j) are the ones fused
+        ["env=moving_target", "robots=2", "num_envs=400", "algo=dcm", "preset=paper"],
         [
             "env=box_pushing",
             "robots=2",

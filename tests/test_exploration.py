@@ -174,3 +174,50 @@ def test_more_than_four_actions_keep_the_exact_exponents(monkeypatch):
     monkeypatch.setattr(exploration, "_uniform", lambda shape, *args, **kw: u.view(shape))
     drawn = exploration.boltzmann_sample(q, 1.0, torch.Generator())
     assert torch.equal(drawn, _unclamped_boltzmann_pick(q, u))
+
+
+def _table_and_index(R: int, n: int, S: int, A: int, envs: int, seed: int = 0):
+    """Every row of an ``[R, n, S, A]`` table as ``[R n S, A]`` (integer-valued, so with ties,
+    and in the hundreds) and each sample's row ``[R envs, n]`` (run-major, robot i's block)."""
+    gen = torch.Generator().manual_seed(seed)
+    table = torch.randint(-200, 200, (R * n * S, A), generator=gen).float()
+    table[::3] = table[::3].round(decimals=-2)  # many ties, and whole tied rows
+    state = torch.randint(0, S, (R, envs, n), generator=gen)
+    base = (torch.arange(R).view(R, 1, 1) * n + torch.arange(n)) * S  # [R, 1, n]
+    return table, (state + base).view(R * envs, n)
+
+
+@pytest.mark.parametrize("kind", ["boltzmann", "epsilon_greedy"])
+@pytest.mark.parametrize("per_run", [False, True])
+@pytest.mark.parametrize("A", [4, 6])
+def test_sampling_from_the_table_rows_equals_sampling_the_gathered_values(kind, per_run, A):
+    """``sample_rows`` (the per-row work once per table row) against ``sample`` of the
+    gathered values: the same actions bit for bit, from the same stream position, with one
+    value and with a grid's value per run, over several steps."""
+    from dcm_torchrl.modules import Schedule
+    from dcm_torchrl.ops import take_rows
+
+    R, n, S, envs = 2, 3, 5, 7  # 30 table rows, 42 samples
+    seeds = [3, 4]
+
+    def make():
+        if kind == "boltzmann":
+            policy = BoltzmannPolicy(temperature=7.0, seeds=seeds)
+            values = [Schedule(0.5), Schedule(30.0, 2.0, steps=3)]
+        else:
+            policy = EpsilonGreedyPolicy(epsilon=0.3, seeds=seeds)
+            values = [Schedule(0.1), Schedule(0.9, 0.2, steps=3)]
+        if per_run:
+            policy.set_run_values(values)
+        return policy
+
+    rows_policy, gathered_policy = make(), make()
+    for step in range(4):
+        table, index = _table_and_index(R, n, S, A, envs, seed=step)
+        for policy in (rows_policy, gathered_policy):
+            policy.set_step(step)
+        from_rows = rows_policy.sample_rows(table, index)
+        from_values = gathered_policy.sample(take_rows(table, index))
+        assert torch.equal(from_rows, from_values)
+        assert rows_policy.rng.counter == gathered_policy.rng.counter == step + 1
+    assert from_rows.shape == (R * envs, n)

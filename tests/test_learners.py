@@ -455,3 +455,38 @@ def test_double_q_bootstraps_on_the_target_value_of_the_online_greedy_action():
     expected = target.gather(-1, greedy).squeeze(-1)  # [B, n]
     assert torch.equal(loss.next_action_values(obs).amax(-1), expected)
     assert not torch.equal(expected, target.amax(-1))  # it is not the plain target max
+
+
+@pytest.mark.parametrize("algo", ["dcm", "iql", "vdn", "hysteretic"])
+def test_the_tabular_step_with_more_samples_than_table_rows_is_the_step_per_sample(algo):
+    """With more samples than the table has rows (here 64 against 52), ``act`` does the
+    policy's per-row work on the table's rows and the update takes ``V_j`` once per row; both
+    must give what the per-sample path gives, bit for bit: the actions, the new table and the
+    statistics."""
+    import copy
+
+    from dcm_torchrl.trainer import Trainer
+
+    trainer = Trainer(
+        config("env=moving_target", "env.grid_size=3", "robots=2", "num_envs=32", f"algo={algo}")
+    )
+    for _ in range(30):  # a table with values in it, and ties left
+        trainer.train_step()
+    learner, env = trainer.learner, trainer.env
+    table = learner.q_table.flat_rows()
+    observation, _ = env.observation()
+    assert observation.numel() > table.shape[0]  # the per-row paths are the ones taken
+
+    per_sample = copy.deepcopy(learner)
+    action = learner.act(observation)
+    assert torch.equal(action, per_sample.policy.sample(per_sample.action_values(observation)))
+
+    t = env.step_tensors(action)
+    assert learner.loss.bootstraps_on_max
+    per_sample.loss.bootstraps_on_max = False  # the full rows [B, n, A], as any formula gets
+    assert learner.update_rule._next_values(t.next_observation).shape[-1] == 1
+    stats, expected = learner.step(t), per_sample.step(t)
+    assert torch.equal(learner.q_table.table, per_sample.q_table.table)
+    for key in ("dq", "share"):
+        assert torch.equal(stats[key], expected[key]), key
+    assert stats["share"].sum() > 0 and table.abs().sum() > 0

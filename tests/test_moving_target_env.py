@@ -45,6 +45,30 @@ def test_move_and_step_reward():
     assert not t.terminated.any() and not t.truncated.any()
 
 
+@pytest.mark.parametrize("walls", [False, True])
+def test_the_move_lookup_is_grid_move_on_every_cell_and_move(walls):
+    """``grid.MoveLookup`` (what the env steps with) against ``grid.move`` (the rule): every
+    cell and move of a non-square grid, with and without walls, in a batch of any shape."""
+    from dcm_torchrl.envs import grid
+
+    H, W = 3, 4
+    wall = torch.zeros(H * W, dtype=torch.bool)
+    if walls:
+        wall[[1, 6, 11]] = True
+    table = grid.deltas()
+    lookup = grid.MoveLookup(H, W, table, wall if walls else None)
+    cells = grid.cell_position(torch.arange(H * W), W)  # [C, 2]
+    position = cells.repeat_interleave(5, 0).view(H * W, 5, 2)  # [C, 5, 2] every (cell, move)
+    action = torch.arange(5).repeat(H * W, 1)  # [C, 5]
+    expected = grid.move(position, action, table, H, W, wall if walls else None)
+    got = lookup(position, action)
+    for a, b in zip(got, expected, strict=True):
+        assert torch.equal(a, b) and a.dtype == b.dtype
+    assert (
+        expected[1].any() and not expected[1][~wall, 4].any()
+    )  # blocked; stay never is (off walls)
+
+
 def test_boundary_bump_stays_with_penalty():
     env = MovingTargetEnv(n_robots=4, target_moves=False, seed=0)
     env.reset()

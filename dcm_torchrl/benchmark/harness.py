@@ -171,8 +171,7 @@ def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> 
 
     def with_action(i):
         observation, _ = env.observation()  # [B, n]
-        q = learner.action_values(observation)  # [B, n, A]
-        t = env.step_tensors(learner.policy.sample(q))
+        t = env.step_tensors(learner.act(observation))  # [B, n] actions, as training takes them
         env.reset_finished(t.terminated | t.truncated)
 
     def train(i):

@@ -62,6 +62,38 @@ def move(
     return torch.where(torch.stack((blocked, blocked), -1), position, candidate), blocked
 
 
+class MoveLookup:
+    """:func:`move` for positions on the grid, by table lookup: the same new positions and
+    blocked flags, read from a table of every ``(cell, move)`` built once by :func:`move`.
+
+    Why: one move of ``[B, n, 2]`` positions is then an index and two row gathers, instead of
+    about ten passes of coordinate arithmetic, compares and a select (0.5 ms instead of 1.2 ms
+    at ``B = 16384, n = 8`` on this CPU); the table holds ``height * width * K`` entries.
+    Built by :func:`move` itself, it cannot disagree with it about any cell.
+    """
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        move_table: torch.Tensor,
+        walls: torch.Tensor | None = None,
+    ):
+        self.width, self.n_moves = width, move_table.shape[0]
+        cells = cell_position(torch.arange(height * width, device=move_table.device), width)
+        every = cells.repeat_interleave(self.n_moves, 0)  # [C * K, 2] cell-major
+        moves = torch.arange(self.n_moves, device=move_table.device).repeat(height * width)
+        self.next_position, self.blocked = move(every, moves, move_table, height, width, walls)
+
+    def __call__(
+        self, position: torch.Tensor, action: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``move(position, action, ...)``: ``(new_position [*B, 2], blocked [*B])``."""
+        K = self.n_moves
+        key = position[..., 0] * (self.width * K) + position[..., 1] * K + action  # [*B]
+        return take_rows(self.next_position, key), take_rows(self.blocked, key)
+
+
 def cell_index(position: torch.Tensor, width: int) -> torch.Tensor:
     """Flat cell index ``[*B]`` of ``[*B, 2]`` positions."""
     return position[..., 0] * width + position[..., 1]

@@ -109,6 +109,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
             render_mode=config.render_mode,
             **run,
         )
+        self.move_lookup = grid.MoveLookup(grid_size, grid_size, self.move_table)  # grid.move
 
     @classmethod
     def count_states(cls, config: MovingTargetConfig) -> int:
@@ -153,13 +154,12 @@ class MovingTargetEnv(MultiRobotGridEnv):
         }
 
     def _advance(self, state: State, action: torch.Tensor):
-        G = self.grid_size
         position, target, holding = state["position"], state["target"], state["waiting"]
 
         # 1. searching robots move; holders stay put (their action is "stay") and earn nothing.
         # torch.where, not masked_fill: on a CPU its kernel takes about 1.6x as long
         action = torch.where(holding, grid.STAY, action)  # [B, n]
-        position, bumped = grid.move(position, action, self.move_table, G, G)  # [B, n, 2], [B, n]
+        position, bumped = self.move_lookup(position, action)  # [B, n, 2], [B, n]
         reward = torch.where(bumped, self.bump_reward, self.step_reward)  # [B, n]
         reward = torch.where(holding, 0.0, reward)
 
@@ -171,7 +171,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
         free = ~holding.any(-1)  # [B]
         if self.target_moves:
             target_move = self.rng.randint(grid.N_MOVES + 1, (), self.STREAM_TARGET_MOVE)  # [B]
-            moved_target, _ = grid.move(target, target_move, self.move_table, G, G)
+            moved_target, _ = self.move_lookup(target, target_move)  # [B, 2]
             target = torch.where(free.unsqueeze(-1), moved_target, target)
             caught = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
             grabbed = grabbed | caught

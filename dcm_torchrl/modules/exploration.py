@@ -29,6 +29,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from dcm_torchrl.compiled import DeviceValue, RunValues, tracing
+from dcm_torchrl.ops import take_rows
 from dcm_torchrl.rng import CounterRNG, env_keys
 
 Random = CounterRNG | torch.Generator
@@ -56,16 +57,21 @@ def _cumsum(weights: torch.Tensor) -> torch.Tensor:
 
 
 def _pick(weights: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Index ``i`` with ``cumsum(w)[i-1] <= u * sum(w) < cumsum(w)[i]`` along the last dim.
+    """Index ``i`` with ``cumsum(w)[i-1] <= u * sum(w) < cumsum(w)[i]`` along the last dim:
+    a draw with probability ``w_i / sum(w)`` (``weights [*B, A]`` non-negative, ``u [*B]`` in
+    ``(0, 1)``). See :func:`_pick_cumulative`."""
+    return _pick_cumulative(_cumsum(weights), u)
 
-    ``weights [*B, A]`` non-negative, ``u [*B]`` in ``(0, 1)``: a draw with probability
-    ``w_i / sum(w)``. The count runs over the first ``A - 1`` partial sums only, so that
-    ``u * sum`` rounding up to the total still gives ``A - 1``; and it is a sum of ``A - 1``
-    comparisons on ``[*B]`` rather than a reduction over a last dim of ``A`` (a broadcast
-    last dim of 4 is the slow way on a CPU).
+
+def _pick_cumulative(cum: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """:func:`_pick` from the partial sums ``cum [*B, A]`` of the weights.
+
+    The count runs over the first ``A - 1`` partial sums only, so that ``u * sum`` rounding up
+    to the total still gives ``A - 1``; and it is a sum of ``A - 1`` comparisons on ``[*B]``
+    rather than a reduction over a last dim of ``A`` (a broadcast last dim of 4 is the slow way
+    on a CPU).
     """
-    A = weights.shape[-1]
-    cum = _cumsum(weights)  # [*B, A]
+    A = cum.shape[-1]
     x = u * cum[..., -1]  # [*B]
     if A == 1:
         return torch.zeros_like(x, dtype=torch.int64)
@@ -105,26 +111,42 @@ MIN_EXPONENT = -87.0
 EXACT_CLAMP_ACTIONS = 4
 
 
+def boltzmann_weights(q: torch.Tensor, temperature: float | torch.Tensor) -> torch.Tensor:
+    """The unnormalised Boltzmann weights ``exp(Q/T - max Q/T)`` of ``q [K, ..., A]`` (``[K]``
+    temperatures: one per row), each row on its own: what :func:`boltzmann_sample` draws from.
+
+    The maximum is subtracted before exponentiating, so Q values in the hundreds (``exp(180)``
+    overflows float32) are fine, and exponents below :data:`MIN_EXPONENT` are raised to it where
+    that changes no draw (:data:`EXACT_CLAMP_ACTIONS`). They are not normalised, because the
+    inverse CDF (:func:`_pick`) scales the uniform by their total anyway. (ATen's softmax over a
+    last dim of 4 actions is several times slower than these element-wise passes.)
+    """
+    z = q / _per_row(temperature, q)  # [K, ..., A]
+    exponent = z - z.amax(-1, keepdim=True)  # [K, ..., A] <= 0
+    if q.shape[-1] <= EXACT_CLAMP_ACTIONS:
+        exponent.clamp_min_(MIN_EXPONENT)
+    return torch.exp(exponent)  # [K, ..., A] in (0, 1], the max at 1
+
+
+def greedy_weights(q: torch.Tensor) -> torch.Tensor:
+    """1 at each row's maxima of ``q [..., A]``, else 0: a uniform draw among tied maxima."""
+    return (q == q.amax(-1, keepdim=True)).to(q.dtype)  # [..., A]
+
+
 def boltzmann_sample(
     q: torch.Tensor, temperature: float | torch.Tensor, generator: Random, stream: int = 0
 ) -> torch.Tensor:
-    """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim.
-
-    The weights are ``exp(Q/T - max Q/T)`` (exponents below :data:`MIN_EXPONENT` raised to
-    it, where that changes no draw: :data:`EXACT_CLAMP_ACTIONS`): the maximum is subtracted before exponentiating, so
-    Q values in the hundreds (``exp(180)`` overflows float32) are fine, and they are not
-    normalised, because the inverse CDF (:func:`_pick`) scales the uniform by their total
-    anyway. (ATen's softmax over a last dim of 4 actions is several times slower than these
-    three element-wise passes.) ``temperature`` may be ``[K]`` (one per row).
-    """
+    """Samples ``a ~ softmax(Q(s, .) / T)`` along the last dim (:func:`boltzmann_weights`);
+    ``temperature`` may be ``[K]`` (one per row)."""
     rows = _rows(q)
-    z = rows / _per_row(temperature, rows)  # [*B, A]
-    exponent = z - z.amax(-1, keepdim=True)  # [*B, A] <= 0
-    if rows.shape[-1] <= EXACT_CLAMP_ACTIONS:
-        exponent.clamp_min_(MIN_EXPONENT)
-    weights = torch.exp(exponent)  # [*B, A] in (0, 1], the max at 1
-    u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
-    return _pick(weights, u).view(q.shape[:-1])
+    cum = _cumsum(boltzmann_weights(rows, temperature))  # [*B, A]
+    return boltzmann_draw(cum, generator, stream).view(q.shape[:-1])
+
+
+def boltzmann_draw(cum: torch.Tensor, generator: Random, stream: int = 0) -> torch.Tensor:
+    """:func:`boltzmann_sample` from the partial sums ``cum [K, ..., A]`` of its weights."""
+    u = _uniform(cum.shape[:-1], generator, cum.device, stream)  # [K, ...]
+    return _pick_cumulative(cum, u)
 
 
 def greedy_random_ties(q: torch.Tensor, generator: Random, stream: int = 0) -> torch.Tensor:
@@ -134,9 +156,8 @@ def greedy_random_ties(q: torch.Tensor, generator: Random, stream: int = 0) -> t
     then always pick action 0, which is no way to explore (or to evaluate an untrained state).
     """
     rows = _rows(q)
-    best = (rows == rows.amax(-1, keepdim=True)).to(rows.dtype)  # [*B, A]
     u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
-    return _pick(best, u).view(q.shape[:-1])
+    return _pick(greedy_weights(rows), u).view(q.shape[:-1])
 
 
 #: The stream id of :class:`RandomTies` (the samplers use 0 and 1).
@@ -185,8 +206,17 @@ def epsilon_greedy_sample(
     is itself uniform and picks the action.
     """
     rows = _rows(q)
-    u = _uniform(rows.shape[:-1], generator, q.device, stream=1)  # [*B]
-    A = rows.shape[-1]
+    cum = _cumsum(greedy_weights(rows))  # [*B, A]
+    return epsilon_greedy_draw(cum, epsilon, generator).view(q.shape[:-1])
+
+
+def epsilon_greedy_draw(
+    cum: torch.Tensor, epsilon: float | torch.Tensor, generator: Random
+) -> torch.Tensor:
+    """:func:`epsilon_greedy_sample` from the partial sums ``cum [K, ..., A]`` of the greedy
+    weights (:func:`greedy_weights`)."""
+    u = _uniform(cum.shape[:-1], generator, cum.device, stream=1)  # [K, ...]
+    A = cum.shape[-1]
     if isinstance(epsilon, torch.Tensor) and epsilon.ndim == 1:  # [K] float64, one per row
         eps = epsilon.view(-1, *([1] * (u.ndim - 1)))
         # A / eps in float64, then both in u's dtype: what a scalar epsilon gives, row by row
@@ -198,8 +228,8 @@ def epsilon_greedy_sample(
         eps, scale = float(epsilon), A / max(float(epsilon), 1e-30)
     explore = u < eps
     uniform = (u * scale).long().clamp_max(A - 1)  # u / eps is uniform where u < eps
-    greedy = greedy_random_ties(rows, generator)
-    return torch.where(explore, uniform, greedy).view(q.shape[:-1])
+    greedy = _pick_cumulative(cum, _uniform(cum.shape[:-1], generator, cum.device))  # stream 0
+    return torch.where(explore, uniform, greedy)
 
 
 @dataclass(frozen=True)
@@ -291,6 +321,31 @@ class _ActionSelector(TensorDictModuleBase):
     def sample(self, q: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
+    def sample_rows(self, table_rows: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """:meth:`sample` of ``take_rows(table_rows, index)``, the same draws, with the part of
+        the selection that depends only on a row's values done once per table row.
+
+        ``table_rows [N, A]``: every row of a table, ``R`` runs' blocks (run-major);
+        ``index [K, n]``: each sample's row. A selection is per-row weights (Boltzmann's
+        exponentials, the greedy maxima), their partial sums, then a draw per sample. The first
+        two are element-wise along a row, so computing them on the ``N`` rows and gathering the
+        partial sums equals computing them on the gathered rows bit for bit, and it is cheaper
+        whenever ``N < K n``: a moving-target table has 362 states a robot against 16384
+        environments' samples (docs/performance.md).
+        """
+        weights = self._row_weights(table_rows, self.value.rows(table_rows.shape[0]))  # [N, A]
+        cum = take_rows(_cumsum(weights), index)  # [K, n, A]
+        return self._draw(cum, lambda rng: self._draw_cumulative(cum, self._value(cum), rng))
+
+    def _row_weights(self, q: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+        """The selection's weights of each row of ``q [N, A]`` (``value``: 0-dim or ``[N]``)."""
+        raise NotImplementedError
+
+    def _draw_cumulative(self, cum: torch.Tensor, value: torch.Tensor, rng) -> torch.Tensor:
+        """The draw from the partial sums ``cum [K, n, A]`` of the weights (``value``: 0-dim
+        or ``[K]``)."""
+        raise NotImplementedError
+
     def clock_state(self) -> dict:
         """Where the random streams are (their keys follow from the seeds and the batch size;
         the exploration value from the step, through :meth:`set_step`)."""
@@ -343,6 +398,12 @@ class BoltzmannPolicy(_ActionSelector):
         """:meth:`sample` at the current temperature from another stream (an evaluation's)."""
         return boltzmann_sample(q, self._value(q), rng)
 
+    def _row_weights(self, q, value):
+        return boltzmann_weights(q, value)
+
+    def _draw_cumulative(self, cum, value, rng):
+        return boltzmann_draw(cum, rng)
+
 
 class EpsilonGreedyPolicy(_ActionSelector):
     """Greedy with probability ``1 - epsilon``, uniform otherwise."""
@@ -358,3 +419,9 @@ class EpsilonGreedyPolicy(_ActionSelector):
     def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
         """:meth:`sample` at the current epsilon from another stream (an evaluation's)."""
         return epsilon_greedy_sample(q, self._value(q), rng)
+
+    def _row_weights(self, q, value):
+        return greedy_weights(q)
+
+    def _draw_cumulative(self, cum, value, rng):
+        return epsilon_greedy_draw(cum, value, rng)

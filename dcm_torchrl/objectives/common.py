@@ -77,6 +77,12 @@ class MultiRobotTDLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    #: Whether :meth:`td_error` reads ``next_q`` only through ``next_q.amax(-1)`` (``V_j``).
+    #: The exact tabular step then passes the values themselves as ``[B, n, 1]``, one max per
+    #: table row instead of one per sample (much less work when the batch has more samples
+    #: than the table has rows). A formula that reads the whole row (an expected-SARSA target)
+    #: leaves it False and gets ``[B, n, A]``.
+    bootstraps_on_max: bool = False
     q_network: nn.Module
     q_network_params: TensorDictParams  # with delay_value (convert_to_functional)
     target_q_network_params: TensorDictParams
@@ -136,7 +142,9 @@ class MultiRobotTDLoss(LossModule):
 
         Args:
             q_taken: ``Q_i(s_i, a_i)`` ``[B, n]``.
-            next_q: ``Q_j(s'_j, .)`` ``[B, n, A]`` (treated as a constant).
+            next_q: ``Q_j(s'_j, .)`` ``[B, n, A]`` (treated as a constant); ``[B, n, 1]``
+                holding ``V_j(s'_j)`` where :attr:`bootstraps_on_max` says the formula needs
+                no more.
             reward: ``R_i`` ``[B, n]``.
             terminated: ``[B]`` bool.
             waiting: robots that took no part in the step ``[B, n]`` bool.

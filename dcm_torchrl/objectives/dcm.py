@@ -49,6 +49,8 @@ class DCMLoss(MultiRobotTDLoss):
         tensor(8010.5000, grad_fn=<DivBackward0>)
     """
 
+    bootstraps_on_max = True  # the target is built from V_j = max_a Q_j(s'_j, a) alone
+
     def __init__(self, q_network: nn.Module, correlation: nn.Module, **kwargs):
         super().__init__(q_network, **kwargs)
         self.correlation = correlation

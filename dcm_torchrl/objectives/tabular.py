@@ -145,7 +145,7 @@ class TabularQUpdate:
         rows = self.table.rows(t.observation)  # [B, n]
         index = rows * self.table.n_actions + t.action  # [B, n]
         q_taken = take_rows(flat_table, index)  # [B, n]
-        next_q = self.table(t.next_observation).detach()  # [B, n, A]
+        next_q = self._next_values(t.next_observation)  # [B, n, A] or V_j as [B, n, 1]
         delta, update = self.loss.td_error(
             q_taken, next_q, t.reward, t.terminated, t.waiting, t.next_position
         )  # [B, n], [B, n]
@@ -163,6 +163,16 @@ class TabularQUpdate:
                 flat_table, self._counts, self._sums, *samples, self.alpha, self.beta
             )  # [B*n] each
         return {"dq": dq.view_as(delta), "share": share.view_as(delta)}  # [B, n] each
+
+    def _next_values(self, next_observation: torch.Tensor) -> torch.Tensor:
+        """``Q_j(s'_j, .)`` ``[B, n, A]``; or, for a loss that reads only their max
+        (``bootstraps_on_max``) and a batch with more samples than the table has rows, each
+        row's max taken once on the table and gathered: ``V_j(s'_j)`` as ``[B, n, 1]``."""
+        rows = self.table.rows(next_observation)  # [B, n]
+        table = self.table.flat_rows().detach()  # [R * n * S, A]
+        if getattr(self.loss, "bootstraps_on_max", False) and rows.numel() > table.shape[0]:
+            return take_rows(table.amax(-1, keepdim=True), rows)  # [B, n, 1]
+        return take_rows(table, rows)  # [B, n, A]
 
 
 def _scatter_mean(

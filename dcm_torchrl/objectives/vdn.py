@@ -36,6 +36,8 @@ class VDNLoss(MultiRobotTDLoss):
     (see :func:`vdn_entry_rate` for the stable default).
     """
 
+    bootstraps_on_max = True  # the target is built from V_j = max_a Q_j(s'_j, a) alone
+
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
         member = acting.to(reward.dtype) if self.waiting == "excluded" else torch.ones_like(reward)
