@@ -85,11 +85,13 @@ class TrainingMetrics:
         self._return *= keep.unsqueeze(-1)
         self._length *= keep
         share, dq = update_stats["share"], update_stats["dq"]  # [B, n]
-        per_sample = torch.stack((share * dq, share * dq.abs(), share))  # [3, B, n]
-        self._dq[:, 0] += per_sample
+        weighted = share * dq  # [B, n]; share >= 0, so |share * dq| = share * |dq| exactly
+        per_sample = (weighted, weighted.abs(), share)
+        for total, x in zip(self._dq[:, 0], per_sample, strict=True):  # in place, no [3, B, n]
+            total += x
         if self.phase_names:
             in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
-            self._dq[:, 1:] += per_sample.unsqueeze(1) * in_phase  # [3, P, B, n]
+            self._dq[:, 1:] += torch.stack(per_sample).unsqueeze(1) * in_phase  # [3, P, B, n]
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The accumulators of the current window and the running episodes, for a checkpoint."""

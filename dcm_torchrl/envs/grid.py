@@ -64,12 +64,19 @@ def move(
 
 class MoveLookup:
     """:func:`move` for positions on the grid, by table lookup: the same new positions and
-    blocked flags, read from a table of every ``(cell, move)`` built once by :func:`move`.
+    blocked flags, read from a table of every ``(frozen, cell, move)`` built once by
+    :func:`move`.
 
-    Why: one move of ``[B, n, 2]`` positions is then an index and two row gathers, instead of
-    about ten passes of coordinate arithmetic, compares and a select (0.5 ms instead of 1.2 ms
-    at ``B = 16384, n = 8`` on this CPU); the table holds ``height * width * K`` entries.
-    Built by :func:`move` itself, it cannot disagree with it about any cell.
+    Why: one move of ``[B, n, 2]`` positions is then one key and a gather per output, instead
+    of about ten passes of coordinate arithmetic, compares and selects (at ``B = 16384, n = 8``
+    on this CPU the move alone goes from 1.2 ms to 0.5 ms). Built by :func:`move` itself, it
+    cannot disagree with it about any cell.
+
+    :meth:`key` names an entry; the tables :attr:`next_position` ``[2 C K, 2]``,
+    :attr:`next_cell` ``[2 C K]`` and :attr:`blocked` ``[2 C K]`` are read at it (a task may
+    build its own tables of the same keys, such as each entry's reward). The second half of
+    each table is for **frozen** entities (a robot holding the target): every move stays and
+    none is blocked, so that freezing costs no pass of its own.
     """
 
     def __init__(
@@ -79,18 +86,33 @@ class MoveLookup:
         move_table: torch.Tensor,
         walls: torch.Tensor | None = None,
     ):
-        self.width, self.n_moves = width, move_table.shape[0]
-        cells = cell_position(torch.arange(height * width, device=move_table.device), width)
-        every = cells.repeat_interleave(self.n_moves, 0)  # [C * K, 2] cell-major
-        moves = torch.arange(self.n_moves, device=move_table.device).repeat(height * width)
-        self.next_position, self.blocked = move(every, moves, move_table, height, width, walls)
+        C, K, dev = height * width, move_table.shape[0], move_table.device
+        self.width, self.n_moves, self.n_cells = width, K, C
+        cells = cell_position(torch.arange(C, device=dev), width)  # [C, 2]
+        every = cells.repeat_interleave(K, 0)  # [C * K, 2] cell-major
+        moves = torch.arange(K, device=dev).repeat(C)  # [C * K]
+        moved, blocked = move(every, moves, move_table, height, width, walls)
+        self.next_position = torch.cat((moved, every))  # [2 C K, 2]
+        self.blocked = torch.cat((blocked, torch.zeros_like(blocked)))  # [2 C K]
+        self.next_cell = cell_index(self.next_position, width)  # [2 C K]
+
+    def key(
+        self, position: torch.Tensor, action: torch.Tensor, frozen: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The entry ``[*B]`` of ``position [*B, 2]`` (on the grid) moving by ``action [*B]``,
+        of the frozen half where ``frozen [*B]`` is True."""
+        K = self.n_moves
+        key = position[..., 0] * (self.width * K)  # [*B]
+        key.add_(position[..., 1], alpha=K).add_(action)
+        if frozen is not None:
+            key.add_(frozen, alpha=self.n_cells * K)
+        return key
 
     def __call__(
         self, position: torch.Tensor, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``move(position, action, ...)``: ``(new_position [*B, 2], blocked [*B])``."""
-        K = self.n_moves
-        key = position[..., 0] * (self.width * K) + position[..., 1] * K + action  # [*B]
+        key = self.key(position, action)
         return take_rows(self.next_position, key), take_rows(self.blocked, key)
 
 

@@ -10,6 +10,7 @@ from torchrl.data import Bounded
 from dcm_torchrl.checks import check_at_least, check_choice
 from dcm_torchrl.envs import grid
 from dcm_torchrl.envs.base import GridTaskConfig, MultiRobotGridEnv, State
+from dcm_torchrl.ops import take_rows
 from dcm_torchrl.render import SceneItem
 
 OBSERVATIONS = ("relative", "absolute")
@@ -109,7 +110,10 @@ class MovingTargetEnv(MultiRobotGridEnv):
             render_mode=config.render_mode,
             **run,
         )
-        self.move_lookup = grid.MoveLookup(grid_size, grid_size, self.move_table)  # grid.move
+        # grid.move by lookup, and each entry's move reward: step, bump, 0 for a holder
+        self.move_lookup = lookup = grid.MoveLookup(grid_size, grid_size, self.move_table)
+        self.move_reward = torch.where(lookup.blocked, self.bump_reward, self.step_reward)
+        self.move_reward[lookup.n_cells * lookup.n_moves :] = 0.0  # [2 C K] float32
 
     @classmethod
     def count_states(cls, config: MovingTargetConfig) -> int:
@@ -156,24 +160,28 @@ class MovingTargetEnv(MultiRobotGridEnv):
     def _advance(self, state: State, action: torch.Tensor):
         position, target, holding = state["position"], state["target"], state["waiting"]
 
-        # 1. searching robots move; holders stay put (their action is "stay") and earn nothing.
-        # torch.where, not masked_fill: on a CPU its kernel takes about 1.6x as long
-        action = torch.where(holding, grid.STAY, action)  # [B, n]
-        position, bumped = self.move_lookup(position, action)  # [B, n, 2], [B, n]
-        reward = torch.where(bumped, self.bump_reward, self.step_reward)  # [B, n]
-        reward = torch.where(holding, 0.0, reward)
+        # 1. searching robots move; holders stay put and earn nothing (the lookup's frozen
+        # half: no pass of their own). A flat key and one gather per output, not coordinate
+        # arithmetic on [B, n, 2] (docs/performance.md).
+        lookup = self.move_lookup
+        key = lookup.key(position, action, frozen=holding)  # [B, n]
+        position = take_rows(lookup.next_position, key)  # [B, n, 2]
+        cell = take_rows(lookup.next_cell, key)  # [B, n]
+        reward = take_rows(self.move_reward, key)  # [B, n] step, bump or 0
 
         # 2. robots that stepped onto the target grab it.
-        grabbed = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
+        target_cell = grid.cell_index(target, self.grid_size)  # [B]
+        grabbed = (cell == target_cell.unsqueeze(-1)) & ~holding  # [B, n]
         holding = holding | grabbed
 
-        # 3. an unheld target moves; searching robots on its new cell grab it.
-        free = ~holding.any(-1)  # [B]
+        # 3. an unheld target moves (a held one is frozen); searching robots on its new cell
+        # grab it.
         if self.target_moves:
             target_move = self.rng.randint(grid.N_MOVES + 1, (), self.STREAM_TARGET_MOVE)  # [B]
-            moved_target, _ = self.move_lookup(target, target_move)  # [B, 2]
-            target = torch.where(free.unsqueeze(-1), moved_target, target)
-            caught = grid.same_cell(position, target.unsqueeze(1)) & ~holding  # [B, n]
+            target_key = lookup.key(target, target_move, frozen=holding.any(-1))  # [B]
+            target = take_rows(lookup.next_position, target_key)  # [B, 2]
+            target_cell = take_rows(lookup.next_cell, target_key)  # [B]
+            caught = (cell == target_cell.unsqueeze(-1)) & ~holding  # [B, n]
             grabbed = grabbed | caught
             holding = holding | caught
 
