@@ -66,6 +66,26 @@ RESTART_ENVS = {
 }
 
 
+@pytest.mark.parametrize("name", sorted(ENVS))
+@pytest.mark.parametrize("bad", [-1, 4, 7])
+def test_an_action_outside_the_moves_is_refused_by_name_and_changes_nothing(name, bad):
+    """The moving target moves by lookup, where an action of 7 would read the next cell's
+    entry instead of failing: both paths refuse it, before anything moves."""
+    lean, public = ENVS[name](9), ENVS[name](9)
+    lean.reset()
+    td = public.reset()
+    before = {k: v.clone() for k, v in lean.state.items()}
+    action = torch.zeros(lean.num_envs, lean.n_robots, dtype=torch.int64)
+    action[-1, -1] = bad
+    with pytest.raises(ValueError, match=rf"action {bad} is not one of 0..3 \(up, down"):
+        lean.step_tensors(action)
+    assert all(torch.equal(lean.state[k], v) for k, v in before.items())
+    assert lean.rng.counter == public.rng.counter
+    td["agents", "action"] = action
+    with pytest.raises(ValueError, match=rf"action {bad} is not one of"):
+        public.step(td)
+
+
 @pytest.mark.parametrize("name", sorted(RESTART_ENVS))
 def test_restarting_only_the_done_rows_equals_restarting_where_done(name, monkeypatch):
     """Eager on a CPU a partial reset draws, writes and observes only the environments that

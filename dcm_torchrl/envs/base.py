@@ -355,6 +355,8 @@ class MultiRobotGridEnv(EnvBase):
         """
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset() before stepping")
+        if host_read_is_free(self.device):  # eager on a CPU: one pass, no sync, no graph
+            self._check_actions(action)
         state = self._state
         observation = self._current_observation()
         next_state, reward, terminated = self._advance(state, action)
@@ -375,6 +377,21 @@ class MultiRobotGridEnv(EnvBase):
             truncated=truncated,
             next_position=next_state["position"],
         )
+
+    def _check_actions(self, action: torch.Tensor) -> None:
+        """Refuses an action outside ``[0, n_actions)`` by name: a task's lookup tables (the
+        moving target's moves) would read another cell's entry for it, not fail."""
+        if action.numel() == 0:
+            return
+        low, high = torch.aminmax(action)
+        if int(low) < 0 or int(high) >= self.n_actions:
+            bad = int(low) if int(low) < 0 else int(high)
+            names = grid.ACTION_NAMES if self.n_actions == len(grid.ACTION_NAMES) else ()
+            meaning = f" ({', '.join(names)})" if names else ""
+            raise ValueError(
+                f"{type(self).__name__}: action {bad} is not one of 0..{self.n_actions - 1}"
+                f"{meaning}"
+            )
 
     def _current_observation(self) -> torch.Tensor:
         if self._obs is None:
