@@ -87,8 +87,8 @@ class TrainingMetrics:
         share, dq = update_stats["share"], update_stats["dq"]  # [B, n]
         weighted = share * dq  # [B, n]; share >= 0, so |share * dq| = share * |dq| exactly
         per_sample = (weighted, weighted.abs(), share)
-        for total, x in zip(self._dq[:, 0], per_sample, strict=True):  # in place, no [3, B, n]
-            total += x
+        for i, x in enumerate(per_sample):  # in place, no [3, B, n] temporary
+            self._dq[i, 0] += x
         if self.phase_names:
             in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
             self._dq[:, 1:] += torch.stack(per_sample).unsqueeze(1) * in_phase  # [3, P, B, n]

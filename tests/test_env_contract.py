@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import place
 
 from dcm_torchrl.envs import BoxPushingEnv, MovingTargetEnv
 
@@ -84,6 +85,24 @@ def test_an_action_outside_the_moves_is_refused_by_name_and_changes_nothing(name
     td["agents", "action"] = action
     with pytest.raises(ValueError, match=rf"action {bad} is not one of"):
         public.step(td)
+
+
+def test_unchecked_bad_actions_stay_in_the_robots_own_cell(monkeypatch):
+    """Where actions are not checked (a GPU, a compiled step), the moving target clamps them to
+    its move table: a holder stays whatever it is given, 4 and above are "stay", and no robot
+    reads another cell's entry. A float action is refused everywhere by its dtype."""
+    import dcm_torchrl.envs.base as base
+    import dcm_torchrl.envs.moving_target as moving_target
+
+    env = MovingTargetEnv(n_robots=3, num_envs=1, target_moves=False, grid_size=4, seed=0)
+    env.reset()
+    place(env, [[1, 1], [2, 2], [3, 0]], target=[1, 1], waiting=[True, False, False])  # 0 holds
+    with pytest.raises(TypeError, match="integer move indices, got dtype torch.float32"):
+        env.step_tensors(torch.zeros(1, 3))
+    for module in (base, moving_target):
+        monkeypatch.setattr(module, "host_read_is_free", lambda device: False)
+    env.step_tensors(torch.tensor([[5, 7, -1]]))
+    assert env.state["position"][0].tolist() == [[1, 1], [2, 2], [2, 0]]  # stay, stay, up
 
 
 @pytest.mark.parametrize("name", sorted(RESTART_ENVS))

@@ -221,3 +221,8 @@ def test_sampling_from_the_table_rows_equals_sampling_the_gathered_values(kind, 
         assert torch.equal(from_rows, from_values)
         assert rows_policy.rng.counter == gathered_policy.rng.counter == step + 1
     assert from_rows.shape == (R * envs, n)
+    if not per_run:  # one run's one sample (a 0-dim index): one action, 0-dim, as sample's
+        kind_class = type(rows_policy)
+        single, twin = kind_class(seed=3), kind_class(seed=3)
+        one = single.sample_rows(table, index[0, 0])
+        assert one.shape == () and one == twin.sample(table[index[0, 0]])

@@ -355,6 +355,10 @@ class MultiRobotGridEnv(EnvBase):
         """
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset() before stepping")
+        if action.is_floating_point() or action.is_complex():  # metadata: free anywhere
+            raise TypeError(
+                f"{type(self).__name__}: actions are integer move indices, got dtype {action.dtype}"
+            )
         if host_read_is_free(self.device):  # eager on a CPU: one pass, no sync, no graph
             self._check_actions(action)
         state = self._state
@@ -380,7 +384,10 @@ class MultiRobotGridEnv(EnvBase):
 
     def _check_actions(self, action: torch.Tensor) -> None:
         """Refuses an action outside ``[0, n_actions)`` by name: a task's lookup tables (the
-        moving target's moves) would read another cell's entry for it, not fail."""
+        moving target's moves) would read another cell's entry for it, not fail. Made eager on
+        a CPU only (elsewhere it would be a sync or a graph break); there a task keeps a bad
+        action from reading another cell's entry by clamping it (the moving target: to its
+        move table, so that 4 and above stay)."""
         if action.numel() == 0:
             return
         low, high = torch.aminmax(action)

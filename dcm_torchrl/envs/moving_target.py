@@ -8,6 +8,7 @@ import torch
 from torchrl.data import Bounded
 
 from dcm_torchrl.checks import check_at_least, check_choice
+from dcm_torchrl.compiled import host_read_is_free
 from dcm_torchrl.envs import grid
 from dcm_torchrl.envs.base import GridTaskConfig, MultiRobotGridEnv, State
 from dcm_torchrl.ops import take_rows
@@ -164,6 +165,8 @@ class MovingTargetEnv(MultiRobotGridEnv):
         # half: no pass of their own). A flat key and one gather per output, not coordinate
         # arithmetic on [B, n, 2] (docs/performance.md).
         lookup = self.move_lookup
+        if not host_read_is_free(self.device):  # unchecked (base._check_actions): stay inside
+            action = action.clamp(0, lookup.n_moves - 1)  # the cell's own entries (4+: stay)
         key = lookup.key(position, action, frozen=holding)  # [B, n]
         position = take_rows(lookup.next_position, key)  # [B, n, 2]
         cell = take_rows(lookup.next_cell, key)  # [B, n]

@@ -333,9 +333,12 @@ class _ActionSelector(TensorDictModuleBase):
         whenever ``N < K n``: a moving-target table has 362 states a robot against 16384
         environments' samples (docs/performance.md).
         """
+        shape = index.shape
+        index = index.reshape(1) if index.ndim == 0 else index  # the keyed dim, as in sample
         weights = self._row_weights(table_rows, self.value.rows(table_rows.shape[0]))  # [N, A]
         cum = take_rows(_cumsum(weights), index)  # [K, n, A]
-        return self._draw(cum, lambda rng: self._draw_cumulative(cum, self._value(cum), rng))
+        action = self._draw(cum, lambda rng: self._draw_cumulative(cum, self._value(cum), rng))
+        return action.view(shape)  # [K, n]
 
     def _row_weights(self, q: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
         """The selection's weights of each row of ``q [N, A]`` (``value``: 0-dim or ``[N]``)."""

@@ -81,7 +81,8 @@ class MultiRobotTDLoss(LossModule):
     #: The exact tabular step then passes the values themselves as ``[B, n, 1]``, one max per
     #: table row instead of one per sample (much less work when the batch has more samples
     #: than the table has rows). A formula that reads the whole row (an expected-SARSA target)
-    #: leaves it False and gets ``[B, n, A]``.
+    #: leaves it False and gets ``[B, n, A]``; so must a subclass of DCMLoss or VDNLoss
+    #: (which set it True) whose own ``td_error`` reads the whole row.
     bootstraps_on_max: bool = False
     q_network: nn.Module
     q_network_params: TensorDictParams  # with delay_value (convert_to_functional)
