@@ -181,7 +181,7 @@ class TabularLearner(Learner):
         _ActionSelector.sample_rows`)."""
         rows = self.q_table.rows(observation)  # [B, n]
         table = self.q_table.flat_rows().detach()  # [R * n * S, A]
-        if rows.numel() > table.shape[0]:
+        if self.q_table.has_fewer_rows_than(rows):
             return self.policy.sample_rows(table, rows)
         return self.policy.sample(take_rows(table, rows))  # [B, n, A] values sampled
 

@@ -390,9 +390,9 @@ class MultiRobotGridEnv(EnvBase):
         move table, so that 4 and above stay)."""
         if action.numel() == 0:
             return
-        low, high = torch.aminmax(action)
-        if int(low) < 0 or int(high) >= self.n_actions:
-            bad = int(low) if int(low) < 0 else int(high)
+        low, high = (int(x) for x in torch.aminmax(action))
+        if low < 0 or high >= self.n_actions:
+            bad = low if low < 0 else high
             names = grid.ACTION_NAMES if self.n_actions == len(grid.ACTION_NAMES) else ()
             meaning = f" ({', '.join(names)})" if names else ""
             raise ValueError(

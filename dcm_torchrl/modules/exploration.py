@@ -140,11 +140,13 @@ def boltzmann_sample(
     ``temperature`` may be ``[K]`` (one per row)."""
     rows = _rows(q)
     cum = _cumsum(boltzmann_weights(rows, temperature))  # [*B, A]
-    return boltzmann_draw(cum, generator, stream).view(q.shape[:-1])
+    return draw_cumulative(cum, generator, stream).view(q.shape[:-1])
 
 
-def boltzmann_draw(cum: torch.Tensor, generator: Random, stream: int = 0) -> torch.Tensor:
-    """:func:`boltzmann_sample` from the partial sums ``cum [K, ..., A]`` of its weights."""
+def draw_cumulative(cum: torch.Tensor, generator: Random, stream: int = 0) -> torch.Tensor:
+    """The inverse-CDF draw (:func:`_pick_cumulative`) from the partial sums ``cum [K, ..., A]``
+    of some weights, with one uniform per row of ``stream``: Boltzmann's draw, and the greedy
+    draw among tied maxima."""
     u = _uniform(cum.shape[:-1], generator, cum.device, stream)  # [K, ...]
     return _pick_cumulative(cum, u)
 
@@ -156,8 +158,7 @@ def greedy_random_ties(q: torch.Tensor, generator: Random, stream: int = 0) -> t
     then always pick action 0, which is no way to explore (or to evaluate an untrained state).
     """
     rows = _rows(q)
-    u = _uniform(rows.shape[:-1], generator, q.device, stream)  # [*B]
-    return _pick(greedy_weights(rows), u).view(q.shape[:-1])
+    return draw_cumulative(_cumsum(greedy_weights(rows)), generator, stream).view(q.shape[:-1])
 
 
 #: The stream id of :class:`RandomTies` (the samplers use 0 and 1).
@@ -228,7 +229,7 @@ def epsilon_greedy_draw(
         eps, scale = float(epsilon), A / max(float(epsilon), 1e-30)
     explore = u < eps
     uniform = (u * scale).long().clamp_max(A - 1)  # u / eps is uniform where u < eps
-    greedy = _pick_cumulative(cum, _uniform(cum.shape[:-1], generator, cum.device))  # stream 0
+    greedy = draw_cumulative(cum, generator)  # stream 0: the greedy action, ties at random
     return torch.where(explore, uniform, greedy)
 
 
@@ -273,7 +274,10 @@ def _acting_greedily() -> bool:
 
 
 class _ActionSelector(TensorDictModuleBase):
-    """Shared plumbing: keys, random streams, greedy switch. Subclasses define :meth:`sample`.
+    """Shared plumbing: keys, random streams, greedy switch, and the sampling itself
+    (:meth:`sample`, :meth:`sample_with`, :meth:`sample_rows`). Subclasses define the formula:
+    each row's weights (:meth:`_row_weights`) and the draw from their partial sums
+    (:meth:`_draw_cumulative`).
 
     Args:
         seed: the seed of a single run; or
@@ -319,7 +323,17 @@ class _ActionSelector(TensorDictModuleBase):
         return action
 
     def sample(self, q: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """Exploration actions ``[*B, n]`` for action values ``q [*B, n, A]``, from this
+        policy's stream (which then advances)."""
+        return self._draw(q, lambda rng: self.sample_with(q, rng))
+
+    def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
+        """:meth:`sample` at the current exploration value from another stream (an
+        evaluation's): the weights of each row, their partial sums, a draw per row."""
+        rows = _rows(q)
+        value = self._value(q)  # 0-dim, or [K] per row (a grid)
+        cum = _cumsum(self._row_weights(rows, value))  # [K, ..., A]
+        return self._draw_cumulative(cum, value, rng).view(q.shape[:-1])
 
     def sample_rows(self, table_rows: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """:meth:`sample` of ``take_rows(table_rows, index)``, the same draws, with the part of
@@ -394,18 +408,11 @@ class BoltzmannPolicy(_ActionSelector):
 
     temperature = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
-    def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: boltzmann_sample(q, self._value(q), rng))
-
-    def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
-        """:meth:`sample` at the current temperature from another stream (an evaluation's)."""
-        return boltzmann_sample(q, self._value(q), rng)
-
     def _row_weights(self, q, value):
-        return boltzmann_weights(q, value)
+        return boltzmann_weights(q, value)  # as boltzmann_sample
 
     def _draw_cumulative(self, cum, value, rng):
-        return boltzmann_draw(cum, rng)
+        return draw_cumulative(cum, rng)
 
 
 class EpsilonGreedyPolicy(_ActionSelector):
@@ -416,15 +423,8 @@ class EpsilonGreedyPolicy(_ActionSelector):
 
     epsilon = property(lambda self: self.value.host, lambda self, v: self.value.set(v))
 
-    def sample(self, q: torch.Tensor) -> torch.Tensor:
-        return self._draw(q, lambda rng: epsilon_greedy_sample(q, self._value(q), rng))
-
-    def sample_with(self, q: torch.Tensor, rng: Random) -> torch.Tensor:
-        """:meth:`sample` at the current epsilon from another stream (an evaluation's)."""
-        return epsilon_greedy_sample(q, self._value(q), rng)
-
     def _row_weights(self, q, value):
-        return greedy_weights(q)
+        return greedy_weights(q)  # as epsilon_greedy_sample
 
     def _draw_cumulative(self, cum, value, rng):
         return epsilon_greedy_draw(cum, value, rng)

@@ -67,6 +67,12 @@ class QTable(nn.Module):
         flat = observation.reshape(self.n_runs, -1, self.n_agents)  # [R, E, n]
         return (flat + self._row_base).view(observation.shape)  # [*B, n]
 
+    def has_fewer_rows_than(self, rows: torch.Tensor) -> bool:
+        """Whether the table has fewer rows than ``rows`` (samples' rows, any shape) names:
+        then work that depends only on a row's values (a policy's weights, ``max_a Q``) is
+        cheaper done once per table row and gathered than once per sample."""
+        return self.n_runs * self.n_agents * self.n_states < rows.numel()
+
     def flat_rows(self) -> torch.Tensor:
         """The table as ``[R * n * S, A]`` (a view)."""
         return self.table.view(-1, self.n_actions)

@@ -170,7 +170,7 @@ class TabularQUpdate:
         row's max taken once on the table and gathered: ``V_j(s'_j)`` as ``[B, n, 1]``."""
         rows = self.table.rows(next_observation)  # [B, n]
         table = self.table.flat_rows().detach()  # [R * n * S, A]
-        if getattr(self.loss, "bootstraps_on_max", False) and rows.numel() > table.shape[0]:
+        if getattr(self.loss, "bootstraps_on_max", False) and self.table.has_fewer_rows_than(rows):
             return take_rows(table.amax(-1, keepdim=True), rows)  # [B, n, 1]
         return take_rows(table, rows)  # [B, n, A]
 
