@@ -23,6 +23,7 @@ log_runs: separate
 total_steps: 20000
 device: cpu
 compile: false
+native: false
 log_interval: 500
 eval_interval: 2000
 eval_steps: 1000
@@ -52,4 +53,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, exists, compile, resume, checkpoint_interval, checkpoint_keep]
+        exclude_keys: [env, robots, algo, seed, runs, log_runs, progress, exists, compile, native, resume, checkpoint_interval, checkpoint_keep]

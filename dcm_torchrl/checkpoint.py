@@ -49,6 +49,7 @@ RESUMABLE_CHANGES = (
     "checkpoint_interval",
     "checkpoint_keep",
     "compile",
+    "native",
     "on_divergence",
     "exists",
     "resume",

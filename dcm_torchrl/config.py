@@ -256,6 +256,9 @@ class TrainConfig:
     total_steps: int = 20_000  # joint steps per environment
     device: str = "cpu"  # torch device: cpu, cuda, cuda:1, ...
     compile: bool = False  # fuse the training step with torch.compile (see docs/performance.md)
+    # the hand-written C++ / OpenMP step where it applies (moving target, DCM / IQL, Boltzmann,
+    # CPU), equal to the torch step bit for bit; elsewhere a warning and the torch step
+    native: bool = False
     log_interval: int = 500  # steps per environment between TensorBoard points
     eval_interval: int = 2000  # steps between greedy evaluations (0: none)
     eval_steps: int = 1000  # joint steps of one greedy evaluation

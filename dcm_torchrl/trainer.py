@@ -52,6 +52,7 @@ from dcm_torchrl.io import write_text
 from dcm_torchrl.logging import ScalarWriter, final_metrics, run_hparams
 from dcm_torchrl.memory import check_fits
 from dcm_torchrl.metrics import TrainingMetrics, success_metric
+from dcm_torchrl.native import native_step
 from dcm_torchrl.report import end_of_run
 from dcm_torchrl.rundir import (
     aggregate_summary,
@@ -151,8 +152,24 @@ class Trainer:
         self._window_steps = 0  # steps recorded in the metrics since the last window
         self.learner.policy.generator_for(self.env.num_envs)  # its keys, before any tracing
         self._first_step_compiles = cfg.compile  # the progress bar says so until it returns
-        if cfg.compile:
+        #: Which step trains: "native" (the C++ step), "compiled" or "eager" (torch).
+        self.step_impl = "compiled" if cfg.compile else "eager"
+        if cfg.native:
+            self._use_native_step()
+        if cfg.compile and self.step_impl == "compiled":
             self._joint_step = compile_step(self.joint_step, Trainer.joint_step)
+
+    def _use_native_step(self) -> None:
+        """``native=true``: the C++ step (:mod:`dcm_torchrl.native`) where it applies; else a
+        warning that says why, and the torch step (compiled with ``compile=true``)."""
+        step, reason = native_step(self)
+        if step is None:
+            fallback = "compiled" if self.cfg.compile else "eager"
+            warnings.warn(
+                f"native=true: {reason}; the {fallback} torch step trains instead", stacklevel=3
+            )
+            return
+        self._joint_step, self.step_impl, self._first_step_compiles = step, "native", False
 
     @property
     def history(self) -> dict[str, list[float]]:
@@ -169,7 +186,9 @@ class Trainer:
         """One joint step of every environment, with its update (no autograd, no host sync).
 
         The host's bookkeeping (step count, exploration schedule) happens here; the tensor work
-        is :meth:`joint_step`, compiled into fused kernels when ``compile=true``.
+        is :meth:`joint_step`, compiled into fused kernels when ``compile=true``. Returns the
+        step's :class:`~dcm_torchrl.transition.Transition`; None from the native step
+        (``native=true``), which keeps none.
         """
         self.learner.set_step(self.step_count)
         t = self._joint_step()

@@ -349,10 +349,15 @@ class _ActionSelector(TensorDictModuleBase):
         """
         shape = index.shape
         index = index.reshape(1) if index.ndim == 0 else index  # the keyed dim, as in sample
-        weights = self._row_weights(table_rows, self.value.rows(table_rows.shape[0]))  # [N, A]
-        cum = take_rows(_cumsum(weights), index)  # [K, n, A]
+        cum = take_rows(self.cumulative_rows(table_rows), index)  # [K, n, A]
         action = self._draw(cum, lambda rng: self._draw_cumulative(cum, self._value(cum), rng))
         return action.view(shape)  # [K, n]
+
+    def cumulative_rows(self, table_rows: torch.Tensor) -> torch.Tensor:
+        """The partial sums ``[N, A]`` of each table row's weights at the current exploration
+        value: what :meth:`sample_rows` (and the native step, :mod:`dcm_torchrl.native`)
+        draws from."""
+        return _cumsum(self._row_weights(table_rows, self.value.rows(table_rows.shape[0])))
 
     def _row_weights(self, q: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
         """The selection's weights of each row of ``q [N, A]`` (``value``: 0-dim or ``[N]``)."""

@@ -1,0 +1,270 @@
+// One training step of the moving target with a tabular multi-robot TD update, in one pass.
+//
+// The hand-written twin of `Trainer.joint_step` for the configurations that
+// dcm_torchrl/native/step.py accepts (docs/performance.md, "native step"). It is a
+// re-statement of the package's tensor code, not a new algorithm: every operation below is
+// the float32 / integer operation that eager torch performs, in the same order, so that the
+// eager step is its tested reference (tests/test_native.py compares them bit for bit). What
+// depends only on a table row (the policy's partial sums, max_a Q) is computed by torch on the
+// table's rows before the call and read here, so the exploration formula lives in one place.
+//
+// Layout of a step, B environments in parallel (OpenMP), then the table update in sample
+// order (that order is what makes each entry's float sum the one ATen's index_add_ makes):
+//   1. per environment: act (inverse CDF from the row's partial sums), move the robots, grab,
+//      move the target, TD error of every robot, episode metrics, then restart it if done;
+//   2. serially: count the samples of each entry, then add alpha * delta / count to it;
+//   3. per sample: dQ and its share into the metrics.
+//
+// Built at first use by dcm_torchrl/native/build.py with -ffp-contract=off (no fused
+// multiply-add: eager torch rounds every product) and no fast-math.
+
+#include <cmath>
+#include <cstdint>
+
+namespace {
+
+constexpr uint32_t GOLDEN = 0x9E3779B9u;
+
+inline uint32_t mix32(uint32_t x) {  // lowbias32, as dcm_torchrl.rng.mix32
+  x ^= x >> 16;
+  x *= 0x7FEB352Du;
+  x ^= x >> 15;
+  x *= 0x846CA68Bu;
+  x ^= x >> 16;
+  return x;
+}
+
+// CounterRNG.bits for one element: mix32((key ^ salt) + element * GOLDEN), 32-bit wrap.
+inline uint32_t bits(int64_t key, uint32_t salt, uint32_t element) {
+  return mix32((static_cast<uint32_t>(key) ^ salt) + element * GOLDEN);
+}
+
+inline int64_t below(uint32_t b, int64_t high) {  // CounterRNG.randint: (bits * high) >> 32
+  return static_cast<int64_t>((static_cast<uint64_t>(b) * static_cast<uint64_t>(high)) >> 32);
+}
+
+inline float uniform(uint32_t b) {  // CounterRNG.uniform: ((bits >> 8) + 0.5) / 2^24 in float32
+  float top = static_cast<float>(b >> 8);
+  return (top + 0.5f) * (1.0f / 16777216.0f);
+}
+
+}  // namespace
+
+extern "C" {
+
+struct Step {
+  // sizes
+  int64_t B, n, A, E, S, C, G, K, target_choices, max_steps, holding_state;
+  // environment state, updated in place
+  int64_t* position;    // [B, n, 2]
+  int64_t* target;      // [B, 2]
+  bool* waiting;        // [B, n] holds the target
+  int64_t* step_count;  // [B]
+  int64_t* obs;         // [B, n] the cached observation of the current state
+  // the environment's tables (built by its own code)
+  const int64_t* next_position;  // [2 C K, 2] grid.MoveLookup
+  const int64_t* next_cell;      // [2 C K]
+  const float* move_reward;      // [2 C K]
+  const int64_t* obs_table;      // [C * C] observation of (target cell, robot cell)
+  float grab_reward;
+  int64_t target_moves;
+  // random streams: keys [B], salts of (counter, stream) made on the host
+  const int64_t* env_keys;
+  const int64_t* policy_keys;
+  uint32_t move_salt, spawn_salt, policy_salt;
+  // the learner
+  float* q;            // [R n S A]
+  const float* cum;    // [R n S, A] partial sums of the policy's weights of every row
+  const float* vmax;   // [R n S] max_a Q of every row
+  float* counts;       // [R n S A] scratch, zero on entry and on exit
+  float mix_a, mix_b;  // f = a I + b 11^T
+  int64_t mix_kind;    // 0: a x + b sum (tensor form), 1: x, 2: a x, 3: b sum, 4: a x + b sum
+  int64_t waiting_mode;  // 0 frozen, 1 excluded, 2 learn
+  float waiting_reward, gamma, alpha, scale;
+  int64_t has_scale;
+  // per-sample scratch [B n]
+  int64_t* index;
+  float *q_old, *delta, *weight;
+  // metrics (TrainingMetrics' accumulators)
+  float* ret;           // [B, n]
+  float* length;        // [B]
+  float* episode_sums;  // [B, 4]
+  float* dq;            // [3, B, n]: the "all" group's rows, each B n apart (dq_stride)
+  int64_t dq_stride;
+};
+
+static inline float mix_value(const Step& s, const float* x, int64_t i, float sum) {
+  switch (s.mix_kind) {
+    case 1: return x[i];
+    case 2: return s.mix_a * x[i];
+    case 3: return s.mix_b * sum;
+    default: return s.mix_a * x[i] + s.mix_b * sum;
+  }
+}
+
+static inline float row_sum(const float* x, int64_t n) {  // ATen's sum over 8 or fewer: in order
+  float total = x[0];
+  for (int64_t j = 1; j < n; ++j) total += x[j];
+  return total;
+}
+
+static void step_env(const Step& s, int64_t b) {
+  const int64_t n = s.n, A = s.A, K = s.K, C = s.C, G = s.G;
+  const int64_t run_row = (b / s.E) * n * s.S;  // first table row of this env's run
+  int64_t* pos = s.position + b * n * 2;
+  int64_t* tgt = s.target + b * 2;
+  bool* hold = s.waiting + b * n;
+  int64_t* ob = s.obs + b * n;
+  float reward[64], value[64], acted[64];
+  int64_t cell[64], action[64];
+  bool was_holding[64], grabbed[64];
+
+  // 1. act: the inverse CDF of the row's partial sums at one uniform per robot.
+  for (int64_t i = 0; i < n; ++i) {
+    const float* c = s.cum + (run_row + i * s.S + ob[i]) * A;
+    const float x = uniform(bits(s.policy_keys[b], s.policy_salt, static_cast<uint32_t>(i))) * c[A - 1];
+    int64_t a = 0;
+    for (int64_t k = 0; k < A - 1; ++k) a += c[k] <= x;
+    action[i] = a;
+  }
+  // 2. searching robots move (the lookup's frozen half keeps holders in place, reward 0).
+  const int64_t target_cell = tgt[0] * G + tgt[1];
+  bool any_holding = false;
+  for (int64_t i = 0; i < n; ++i) {
+    was_holding[i] = hold[i];
+    const int64_t key = pos[2 * i] * (G * K) + pos[2 * i + 1] * K + action[i] + (hold[i] ? C * K : 0);
+    pos[2 * i] = s.next_position[2 * key];
+    pos[2 * i + 1] = s.next_position[2 * key + 1];
+    cell[i] = s.next_cell[key];
+    reward[i] = s.move_reward[key];
+    grabbed[i] = cell[i] == target_cell && !hold[i];
+    hold[i] = hold[i] || grabbed[i];
+    any_holding = any_holding || hold[i];
+  }
+  // 3. an unheld target moves; robots on its new cell grab it.
+  if (s.target_moves) {
+    const int64_t move = below(bits(s.env_keys[b], s.move_salt, 0), s.target_choices);
+    const int64_t key = tgt[0] * (G * K) + tgt[1] * K + move + (any_holding ? C * K : 0);
+    tgt[0] = s.next_position[2 * key];
+    tgt[1] = s.next_position[2 * key + 1];
+    const int64_t new_cell = s.next_cell[key];
+    for (int64_t i = 0; i < n; ++i) {
+      const bool caught = cell[i] == new_cell && !hold[i];
+      grabbed[i] = grabbed[i] || caught;
+      hold[i] = hold[i] || caught;
+    }
+  }
+  bool terminated = true;
+  for (int64_t i = 0; i < n; ++i) {
+    reward[i] = reward[i] + (grabbed[i] ? s.grab_reward : 0.0f);
+    terminated = terminated && hold[i];
+  }
+  const int64_t steps = s.step_count[b] + 1;
+  s.step_count[b] = steps;
+  const bool truncated = steps >= s.max_steps && !terminated;
+  const int64_t new_target_cell = tgt[0] * G + tgt[1];
+
+  // 4. the TD error of every robot: y_i = R_i + gamma (1 - term) sum_j f(i, j) V_j(s'_j).
+  int64_t next_ob[64];
+  for (int64_t i = 0; i < n; ++i) {
+    next_ob[i] = hold[i] ? s.holding_state : s.obs_table[new_target_cell * C + cell[i]];
+    value[i] = s.vmax[run_row + i * s.S + next_ob[i]];
+  }
+  const float discount = s.gamma * (terminated ? 0.0f : 1.0f);
+  float fv[64];
+  if (s.waiting_mode == 1) {  // excluded: row i of f renormalised over the robots that acted
+    float weighted[64];
+    for (int64_t i = 0; i < n; ++i) {
+      acted[i] = was_holding[i] ? 0.0f : 1.0f;
+      weighted[i] = acted[i] * value[i];
+    }
+    const float sum_v = row_sum(weighted, n), sum_a = row_sum(acted, n);
+    for (int64_t i = 0; i < n; ++i) {
+      float denominator = mix_value(s, acted, i, sum_a);
+      if (denominator < 1.17549435e-38f) denominator = 1.17549435e-38f;  // clamp_min(tiny)
+      fv[i] = mix_value(s, weighted, i, sum_v) / denominator;
+    }
+  } else {
+    const float sum_v = row_sum(value, n);
+    for (int64_t i = 0; i < n; ++i) fv[i] = mix_value(s, value, i, sum_v);
+  }
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t sample = b * n + i;
+    float r = reward[i];
+    bool update = !was_holding[i];
+    if (s.waiting_mode == 2) {  // learn: waiting robots too, with the waiting reward
+      if (was_holding[i]) r = s.waiting_reward;
+      update = true;
+    }
+    const int64_t entry = (run_row + i * s.S + ob[i]) * A + action[i];
+    const float q_taken = s.q[entry];
+    float d = (r + discount * fv[i]) - q_taken;
+    if (s.has_scale) d = d * s.scale;
+    s.index[sample] = entry;
+    s.q_old[sample] = q_taken;
+    s.delta[sample] = d;
+    s.weight[sample] = update ? 1.0f : 0.0f;
+  }
+
+  // 5. episode metrics (TrainingMetrics.record's first half).
+  float* ret = s.ret + b * n;
+  for (int64_t i = 0; i < n; ++i) ret[i] += reward[i];
+  s.length[b] += 1.0f;
+  const bool done = terminated || truncated;
+  const float done_f = done ? 1.0f : 0.0f, keep = done ? 0.0f : 1.0f;
+  float* sums = s.episode_sums + b * 4;
+  const float mean_return = row_sum(ret, n) / static_cast<float>(n);
+  sums[0] += terminated ? 1.0f : 0.0f;
+  sums[1] += done_f;
+  sums[2] += mean_return * done_f;
+  sums[3] += s.length[b] * done_f;
+  for (int64_t i = 0; i < n; ++i) ret[i] *= keep;
+  s.length[b] *= keep;
+
+  // 6. restart a finished environment (its _spawn: target uniform, robots on other cells).
+  if (done) {
+    const int64_t t = below(bits(s.env_keys[b], s.spawn_salt, 0), C);
+    tgt[0] = t / G;
+    tgt[1] = t % G;
+    for (int64_t i = 0; i < n; ++i) {
+      int64_t r = below(bits(s.env_keys[b], s.spawn_salt, static_cast<uint32_t>(i + 1)), C - 1);
+      r += r >= t;
+      pos[2 * i] = r / G;
+      pos[2 * i + 1] = r % G;
+      hold[i] = false;
+      next_ob[i] = s.obs_table[t * C + r];
+    }
+    s.step_count[b] = 0;
+  }
+  for (int64_t i = 0; i < n; ++i) ob[i] = next_ob[i];
+}
+
+// The largest n the per-environment buffers above hold.
+int64_t dcm_native_max_robots() { return 64; }
+
+void dcm_native_moving_target_step(const Step* step) {
+  const Step& s = *step;
+  const int64_t N = s.B * s.n;
+#pragma omp parallel for schedule(static)
+  for (int64_t b = 0; b < s.B; ++b) step_env(s, b);
+  // The mean rule: each entry moves by alpha times the mean TD error of its samples
+  // (TabularQUpdate._scatter_mean), every sum in sample order.
+  for (int64_t k = 0; k < N; ++k) s.counts[s.index[k]] += s.weight[k];
+  for (int64_t k = 0; k < N; ++k) {
+    float count = s.counts[s.index[k]];
+    if (count < 1.0f) count = 1.0f;
+    s.weight[k] = s.weight[k] / count;  // from here on: the sample's share
+  }
+  for (int64_t k = 0; k < N; ++k) s.counts[s.index[k]] = 0.0f;
+  for (int64_t k = 0; k < N; ++k) s.q[s.index[k]] += (s.alpha * s.delta[k]) * s.weight[k];
+#pragma omp parallel for schedule(static)
+  for (int64_t k = 0; k < N; ++k) {
+    const float dq = s.q[s.index[k]] - s.q_old[k];
+    const float weighted = s.weight[k] * dq;
+    s.dq[k] += weighted;
+    s.dq[s.dq_stride + k] += std::fabs(weighted);
+    s.dq[2 * s.dq_stride + k] += s.weight[k];
+  }
+}
+
+}  // extern "C"

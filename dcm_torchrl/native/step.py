@@ -1,0 +1,234 @@
+"""The native step: the trainer's joint step for the moving target, in one C++ / OpenMP pass.
+
+What it covers is what ``python train.py`` runs by default and what most sweeps vary: the
+moving target (index observations, relative or absolute), a tabular learner with DCM's target
+and a static correlation of the form ``f = a I + b 11^T`` (DCM's uniform ``1/n``, IQL's ``I``,
+a self weight), any waiting mode, Boltzmann exploration (with its schedule), a constant or
+scheduled step size, any number of environments and independent runs, on a CPU.
+:func:`unsupported` names the first thing outside that; the trainer then warns and takes the
+torch step, which stays the reference: ``tests/test_native.py`` compares the two bit for bit.
+
+What stays in torch, because it is per table row (hundreds of rows against a hundred
+thousand samples): the policy's partial sums (:meth:`~dcm_torchrl.modules.exploration.
+_ActionSelector.cumulative_rows`, the one statement of the exploration formula) and
+``max_a Q`` of every row. What the C++ does: everything per environment and per sample
+(moving_target_step.cpp).
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import torch
+
+from dcm_torchrl.envs import MovingTargetEnv
+from dcm_torchrl.learners import TabularLearner
+from dcm_torchrl.modules.exploration import BoltzmannPolicy
+from dcm_torchrl.native.build import NativeUnavailable, load
+from dcm_torchrl.objectives import DCMLoss, TabularQUpdate
+from dcm_torchrl.objectives.correlation import StaticCorrelation
+from dcm_torchrl.rng import MASK32, CounterRNG, mix32_int
+
+_I64, _F32, _U32 = ctypes.c_int64, ctypes.c_float, ctypes.c_uint32
+_P = ctypes.c_void_p
+_GOLDEN = 0x9E3779B9
+STATE_KEYS = ("position", "target", "waiting", "step_count")
+WAITING_MODES = {"frozen": 0, "excluded": 1, "learn": 2}
+
+
+def _fields(kind, *names: str) -> list[tuple[str, type]]:
+    return [(name, kind) for name in names]
+
+
+class _Step(ctypes.Structure):
+    """The C ``Step`` struct of moving_target_step.cpp, field for field."""
+
+    _fields_ = [
+        *_fields(_I64, "B", "n", "A", "E", "S", "C", "G", "K"),
+        *_fields(_I64, "target_choices", "max_steps", "holding_state"),
+        *_fields(_P, "position", "target", "waiting", "step_count", "obs"),
+        *_fields(_P, "next_position", "next_cell", "move_reward", "obs_table"),
+        *_fields(_F32, "grab_reward"),
+        *_fields(_I64, "target_moves"),
+        *_fields(_P, "env_keys", "policy_keys"),
+        *_fields(_U32, "move_salt", "spawn_salt", "policy_salt"),
+        *_fields(_P, "q", "cum", "vmax", "counts"),
+        *_fields(_F32, "mix_a", "mix_b"),
+        *_fields(_I64, "mix_kind", "waiting_mode"),
+        *_fields(_F32, "waiting_reward", "gamma", "alpha", "scale"),
+        *_fields(_I64, "has_scale"),
+        *_fields(_P, "index", "q_old", "delta", "weight"),
+        *_fields(_P, "ret", "length", "episode_sums", "dq"),
+        *_fields(_I64, "dq_stride"),
+    ]
+
+
+def salt(rng: CounterRNG, stream: int, counter: int) -> int:
+    """The 32-bit salt of ``(counter, stream)`` that :meth:`CounterRNG._base` xors into every
+    key (the same formula, on the host)."""
+    return mix32_int(mix32_int(counter & MASK32) + (counter >> 32) + stream * _GOLDEN)
+
+
+def _mix_kind(form: tuple[float, float]) -> int:
+    """Which branch of :func:`~dcm_torchrl.objectives.correlation.exchangeable_mix` ``(a, b)``
+    takes: 1 ``x``, 2 ``a x``, 3 ``b sum``, 4 ``a x + b sum``."""
+    a, b = form
+    if b == 0.0:
+        return 1 if a == 1.0 else 2
+    return 3 if a == 0.0 else 4
+
+
+def unsupported(trainer) -> str | None:
+    """Why the native step does not apply to ``trainer`` (a phrase naming the setting), or
+    None when it does."""
+    env, learner = trainer.env, trainer.learner
+    if not isinstance(env, MovingTargetEnv):
+        return f"the native step is the moving target's, not env={env.config.name}'s"
+    if env.encoding != "index":
+        return f"the native step reads index observations, not env.encoding={env.encoding}"
+    if env.device.type != "cpu":
+        return f"the native step is CPU code, not device={env.device}"
+    if not isinstance(learner, TabularLearner) or not isinstance(
+        learner.update_rule, TabularQUpdate
+    ):
+        return "the native step is the tabular update of a learning algorithm (q=table)"
+    loss, update, policy, table = learner.loss, learner.update_rule, learner.policy, learner.q_table
+    if type(loss) is not DCMLoss:
+        return f"the native step computes DCM's target (algo=dcm, iql), not {type(loss).__name__}'s"
+    if not isinstance(loss.correlation, StaticCorrelation) or loss.correlation.form is None:
+        return "the native step mixes with a static f = a I + b 11^T (uniform, identity, self)"
+    if not all(isinstance(x, float) for x in (loss.gamma, update.alpha)):
+        return "the native step takes one value per key, not a grid's per-run values (grid.*)"
+    if update.beta is not None:
+        return f"the native step has no hysteresis (algo.beta={update.beta})"
+    if type(policy) is not BoltzmannPolicy or not hasattr(policy.value, "host"):
+        return "the native step draws Boltzmann actions (algo.exploration=boltzmann)"
+    if table.table.dtype != torch.float32:
+        return f"the native step is float32 code, not a {table.table.dtype} table"
+    most = load().dcm_native_max_robots()
+    if env.n_robots > most:
+        return f"the native step holds at most {most} robots, not robots={env.n_robots}"
+    return None
+
+
+def native_step(trainer):
+    """``(NativeStep(trainer), None)``, or ``(None, reason)`` when it does not apply here."""
+    try:
+        reason = unsupported(trainer)
+        if reason is None:
+            return NativeStep(trainer), None
+    except NativeUnavailable as error:
+        reason = str(error)
+    return None, reason
+
+
+class NativeStep:
+    """``trainer.joint_step()`` for a supported trainer (:func:`unsupported`), one C call.
+
+    It reads and writes the same tensors as the torch step (the env's state and observation,
+    the table, the metrics' accumulators, both random clocks), so a checkpoint, an evaluation
+    or a torch step can come between any two native steps. It returns nothing: the trainer
+    keeps no transition.
+    """
+
+    def __init__(self, trainer):
+        self.library = load()
+        self.env, self.learner, self.metrics = trainer.env, trainer.learner, trainer.metrics
+        env, learner = self.env, self.learner
+        B, n, G = env.num_envs, env.n_robots, env.grid_size
+        C, lookup = G * G, env.move_lookup
+        loss, table = learner.loss, learner.q_table
+        self.policy_rng = learner.policy.generator_for(B)
+        # The env's observation of every (target cell, robot cell), by its own _observe.
+        cells = torch.arange(C, device=env.device)
+        position = torch.stack((cells // G, cells % G), -1)  # [C, 2]
+        grid = {
+            "position": position.unsqueeze(0).expand(C, C, 2),  # [C targets, C robots, 2]
+            "target": position,
+            "waiting": torch.zeros(C, C, dtype=torch.bool, device=env.device),
+        }
+        self._tables = {
+            "next_position": lookup.next_position.contiguous(),
+            "next_cell": lookup.next_cell.contiguous(),
+            "move_reward": env.move_reward.to(torch.float32).contiguous(),
+            "obs_table": env._observe(grid).reshape(-1).contiguous(),  # [C * C]
+        }
+        empty = torch.empty
+        self._scratch = {
+            "index": empty(B * n, dtype=torch.int64),
+            "q_old": empty(B * n),
+            "delta": empty(B * n),
+            "weight": empty(B * n),
+            "counts": torch.zeros(table.table.numel()),
+        }
+        form = loss.correlation.form
+        s = self._struct = _Step()
+        s.B, s.n, s.A, s.E, s.S = B, n, table.n_actions, B // table.n_runs, table.n_states
+        s.C, s.G, s.K = C, G, lookup.n_moves
+        s.target_choices, s.max_steps, s.holding_state = (
+            lookup.n_moves,
+            env.max_steps,
+            env.holding_state,
+        )
+        s.grab_reward, s.target_moves = env.grab_reward, int(env.target_moves)
+        s.mix_a, s.mix_b, s.mix_kind = float(form[0]), float(form[1]), _mix_kind(form)
+        s.waiting_mode, s.waiting_reward = WAITING_MODES[loss.waiting], loss.waiting_reward
+        s.gamma, s.alpha = loss.gamma, learner.update_rule.alpha
+        for name, tensor in (*self._tables.items(), *self._scratch.items()):
+            setattr(s, name, tensor.data_ptr())
+        self._owned: dict[str, torch.Tensor] = {}
+        self._obs: torch.Tensor | None = None
+
+    def _own_state(self) -> dict[str, torch.Tensor]:
+        """The env's state, as tensors of this step's own that it writes in place.
+
+        A reset, a torch step or a loaded checkpoint replaces the env's tensors, and a torch
+        step's transition still refers to the ones it returned; so each new tensor is copied
+        once (contiguous) before the first write, and no tensor of anyone else's is changed.
+        """
+        env = self.env
+        state = env._state
+        for key in STATE_KEYS:
+            if self._owned.get(key) is not state[key]:
+                state[key] = self._owned[key] = state[key].clone(
+                    memory_format=torch.contiguous_format
+                )
+        if self._obs is not env._obs or env._obs is None:
+            env._obs = self._obs = env._current_observation().clone(
+                memory_format=torch.contiguous_format
+            )
+        return state
+
+    def __call__(self) -> None:
+        env, learner, metrics, s = self.env, self.learner, self.metrics, self._struct
+        state = self._own_state()
+        table = learner.q_table.flat_rows().detach()  # [R n S, A]
+        cum = learner.policy.cumulative_rows(table).contiguous()  # [R n S, A]
+        vmax = table.amax(-1).contiguous()  # [R n S]
+        scale = learner.update_rule._scale
+        s.has_scale, s.scale = (0, 1.0) if scale is None else (1, scale.host)
+        env_clock, policy_clock = env.rng.counter, self.policy_rng.counter
+        s.move_salt = salt(env.rng, env.STREAM_TARGET_MOVE, env_clock)
+        s.spawn_salt = salt(env.rng, env.STREAM_SPAWN, env_clock + 1)  # restarts: after advance
+        s.policy_salt = salt(self.policy_rng, 0, policy_clock)
+        for name, tensor in (
+            ("position", state["position"]),
+            ("target", state["target"]),
+            ("waiting", state["waiting"]),
+            ("step_count", state["step_count"]),
+            ("obs", env._obs),
+            ("env_keys", env.rng.keys),
+            ("policy_keys", self.policy_rng.keys),
+            ("q", learner.q_table.table),
+            ("cum", cum),
+            ("vmax", vmax),
+            ("ret", metrics._return),
+            ("length", metrics._length),
+            ("episode_sums", metrics._episode_sums),
+            ("dq", metrics._dq),
+        ):
+            setattr(s, name, tensor.data_ptr())
+        s.dq_stride = metrics._dq[0].numel()
+        self.library.dcm_native_moving_target_step(ctypes.byref(s))
+        env.rng.advance()
+        self.policy_rng.advance()
