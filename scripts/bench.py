@@ -14,7 +14,9 @@ each a superset of the previous one, so that their differences say where time go
 2. ``act``: as 1, with the actions chosen from the Q tables (``QTable`` + ``BoltzmannPolicy``);
 3. ``train``: ``Trainer.train_step()``: as 2, plus the tabular update and the metrics;
 4. ``compiled`` (with ``--compile``): ``train`` with ``compile=true``, the step fused by
-   ``torch.compile`` (each configuration compiles once, ~40 s on a 2-core CPU, not timed).
+   ``torch.compile`` (each configuration compiles once, ~40 s on a 2-core CPU, not timed);
+5. ``native`` (with ``--native``): ``train`` with ``native=true``, the hand-written C++ /
+   OpenMP step (moving target only; built once, about a second, not timed).
 
 With ``--neural`` (or ``--neural-only``) the **neural training step** is timed too:
 ``Trainer.train_step()`` with ``q=mlp`` (the default MLP, replay buffer past
@@ -112,6 +114,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--compile", action="store_true", help="also time train with compile=true (slow: compiles)"
+    )
+    parser.add_argument(
+        "--native", action="store_true", help="also time train with native=true (the C++ step)"
     )
     parser.add_argument(
         "--runs",
@@ -217,6 +222,7 @@ def main(argv=None) -> int:
             "seconds": args.seconds,
             "quick": args.quick,
             "compile": args.compile,
+            "native": args.native,
             "runs": args.runs,
             "tabular": args.tabular,
             "neural": args.neural,

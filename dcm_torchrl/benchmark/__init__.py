@@ -22,8 +22,13 @@ LEVELS = ("env", "act", "train")
 #: The level of ``train`` fused by ``torch.compile`` (``--compile``); the references have no
 #: such level, so it is compared with their ``train``.
 COMPILED = "compiled"
+#: The level of ``train`` on the hand-written C++ step (``--native``, ``native=true``), also
+#: compared with the references' ``train``.
+NATIVE = "native"
+#: The levels that do ``train``'s work another way.
+TRAIN_LEVELS = ("train", COMPILED, NATIVE)
 #: The impl of the neural training step (``--neural``): ``Trainer.train_step()`` with
 #: ``q=mlp`` at level ``train`` (see :mod:`~dcm_torchrl.benchmark.neural`).
 NEURAL = "neural"
 
-__all__ = ["COMPILED", "LEVELS", "NEURAL"]
+__all__ = ["COMPILED", "LEVELS", "NATIVE", "NEURAL", "TRAIN_LEVELS"]

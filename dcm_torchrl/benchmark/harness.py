@@ -27,7 +27,7 @@ from collections.abc import Callable
 
 import torch
 
-from dcm_torchrl.benchmark import COMPILED, LEVELS
+from dcm_torchrl.benchmark import COMPILED, LEVELS, NATIVE, TRAIN_LEVELS
 from dcm_torchrl.benchmark.references import (
     CarefulMovingTarget,
     PythonMovingTarget,
@@ -189,6 +189,11 @@ def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> 
         compiled.train_step()  # compiles (not timed)
         m = measure(lambda i: compiled.train_step(), **timing)
         record(results, impl, env_name, COMPILED, B, n, m, peak_memory_mb(device))
+    if getattr(args, "native", False):
+        native = Trainer(dataclasses.replace(cfg, native=True))
+        if native.step_impl == "native":  # else it warned why (another env, a GPU)
+            m = measure(lambda i: native.train_step(), **timing)
+            record(results, impl, env_name, NATIVE, B, n, m, peak_memory_mb(device))
 
 
 def bench_torchrl(env_name, B, n, args, device, results) -> None:
@@ -270,7 +275,7 @@ def ratios(results: list) -> list[dict]:
         if r["impl"] != "package":
             continue
         key = (r["env"], r["level"], r["B"], r["n"])
-        ref_level = "train" if r["level"] == COMPILED else r["level"]  # same work, fused
+        ref_level = "train" if r["level"] in TRAIN_LEVELS else r["level"]  # the same work
         raw = by_key.get(("raw_torch", r["env"], ref_level, r["B"], r["n"]))
         careful = by_key.get(("careful", r["env"], ref_level, r["B"], r["n"]))
         py = by_key.get(("python", r["env"], ref_level, 1, r["n"]))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from dcm_torchrl.benchmark import COMPILED, LEVELS, NEURAL
+from dcm_torchrl.benchmark import COMPILED, LEVELS, NATIVE, NEURAL, TRAIN_LEVELS
 
 
 def fmt_rate(x: float | None) -> str:
@@ -96,7 +96,7 @@ def format_report(data: dict) -> str:
         )
     out.append("")
     pkg = [r for r in res if r["impl"] == "package" and r["level"] == "train"]
-    levels = LEVELS + ((COMPILED,) if any(r["level"] == COMPILED for r in res) else ())
+    levels = LEVELS + tuple(lv for lv in (COMPILED, NATIVE) if any(r["level"] == lv for r in res))
 
     rows = []
     for r in pkg:
@@ -120,6 +120,7 @@ def format_report(data: dict) -> str:
             "`env`: step_tensors + reset_finished, random actions; `act`: + Q lookup and "
             "Boltzmann; `train`: Trainer.train_step()"
             + ("; `compiled`: the same with compile=true" if COMPILED in levels else "")
+            + ("; `native`: the same with native=true" if NATIVE in levels else "")
             + ". ns/agent-step is of the last level.",
             "",
             _table(
@@ -145,7 +146,7 @@ def format_report(data: dict) -> str:
             )
         return rows
 
-    shown = [lv for lv in ("train", COMPILED) if lv in levels]
+    shown = [lv for lv in TRAIN_LEVELS if lv in levels]
     careful_rows = against("careful", "vs_careful", shown)
     if careful_rows:
         out += [
@@ -153,7 +154,7 @@ def format_report(data: dict) -> str:
             "",
             "The yardstick of docs/performance.md: the same rules and update with flat int32 state,"
             " lookup tables, preallocated buffers and one draw per random quantity (equal to the"
-            " package step by step, tests/test_bench.py). Package `train` (and `compiled`) "
+            " package step by step, tests/test_bench.py). Package `train` (`compiled`, `native`) "
             "throughput / its throughput at the same B and n (> 1: the package is faster).",
             "",
             _table(
@@ -170,7 +171,7 @@ def format_report(data: dict) -> str:
             "### Against reference (a), raw batched torch (moving target)",
             "",
             "Package throughput / reference throughput at the same B and n, per level "
-            "(> 1: the package is faster); `compiled` is compared with the raw `train`.",
+            "(> 1: the package is faster); `compiled` and `native` are compared with the raw `train`.",
             "",
             _table(
                 ["B", "n", "raw train agent-steps/s", *levels],
@@ -228,7 +229,7 @@ def format_report(data: dict) -> str:
         ns = sorted({r["n"] for r in pkg if r["env"] == env_name})
         if not Bs:
             continue
-        for level in ("train", COMPILED) if COMPILED in levels else ("train",):
+        for level in [lv for lv in TRAIN_LEVELS if lv in levels]:
             rows = []
             for B in Bs:
                 cells = [str(B)]
@@ -248,7 +249,7 @@ def format_report(data: dict) -> str:
 
     run_rows = []
     for r in res:
-        if r["impl"] != "runs" or r["level"] not in ("train", COMPILED):
+        if r["impl"] != "runs" or r["level"] not in TRAIN_LEVELS:
             continue
         shared = get.get(("package", r["env"], r["level"], r["B"], r["n"]))
         run_rows.append(

@@ -21,6 +21,8 @@
 #include <cmath>
 #include <cstdint>
 
+#include <omp.h>
+
 namespace {
 
 constexpr uint32_t GOLDEN = 0x9E3779B9u;
@@ -50,8 +52,7 @@ inline float uniform(uint32_t b) {  // CounterRNG.uniform: ((bits >> 8) + 0.5) /
 
 }  // namespace
 
-extern "C" {
-
+// The step's tensors and numbers, filled by dcm_torchrl/native/step.py (its _Step mirrors it).
 struct Step {
   // sizes
   int64_t B, n, A, E, S, C, G, K, target_choices, max_steps, holding_state;
@@ -74,8 +75,11 @@ struct Step {
   uint32_t move_salt, spawn_salt, policy_salt;
   // the learner
   float* q;            // [R n S A]
-  const float* cum;    // [R n S, A] partial sums of the policy's weights of every row
-  const float* vmax;   // [R n S] max_a Q of every row
+  // The partial sums of the policy's weights: of every table row [R n S, A], or (cum_per_sample)
+  // of each sample's row [B n, A] when the table has more rows than the batch has samples.
+  const float* cum;
+  int64_t cum_per_sample;
+  const float* vmax;   // [R n S] max_a Q of every row; null: taken from the row here
   float* counts;       // [R n S A] scratch, zero on entry and on exit
   float mix_a, mix_b;  // f = a I + b 11^T
   int64_t mix_kind;    // 0: a x + b sum (tensor form), 1: x, 2: a x, 3: b sum, 4: a x + b sum
@@ -102,14 +106,31 @@ static inline float mix_value(const Step& s, const float* x, int64_t i, float su
   }
 }
 
+static inline float row_max(const float* x, int64_t A) {  // amax: NaN if any is NaN
+  float best = x[0];
+  for (int64_t k = 1; k < A; ++k)
+    if (x[k] > best || std::isnan(x[k])) best = std::isnan(best) ? best : x[k];
+  return best;
+}
+
 static inline float row_sum(const float* x, int64_t n) {  // ATen's sum over 8 or fewer: in order
   float total = x[0];
   for (int64_t j = 1; j < n; ++j) total += x[j];
   return total;
 }
 
+// TrainingMetrics.record's second half: a sample's dQ and share.
+static inline void add_update_stats(const Step& s, int64_t k, float share, float change) {
+  const float weighted = share * change;
+  s.dq[k] += weighted;
+  s.dq[s.dq_stride + k] += std::fabs(weighted);
+  s.dq[2 * s.dq_stride + k] += share;
+}
+
+// One environment's step; N > 0: the team size known at compile time (its loops unrolled).
+template <int64_t N>
 static void step_env(const Step& s, int64_t b) {
-  const int64_t n = s.n, A = s.A, K = s.K, C = s.C, G = s.G;
+  const int64_t n = N > 0 ? N : s.n, A = s.A, K = s.K, C = s.C, G = s.G;
   const int64_t run_row = (b / s.E) * n * s.S;  // first table row of this env's run
   int64_t* pos = s.position + b * n * 2;
   int64_t* tgt = s.target + b * 2;
@@ -121,7 +142,7 @@ static void step_env(const Step& s, int64_t b) {
 
   // 1. act: the inverse CDF of the row's partial sums at one uniform per robot.
   for (int64_t i = 0; i < n; ++i) {
-    const float* c = s.cum + (run_row + i * s.S + ob[i]) * A;
+    const float* c = s.cum + (s.cum_per_sample ? b * n + i : run_row + i * s.S + ob[i]) * A;
     const float x = uniform(bits(s.policy_keys[b], s.policy_salt, static_cast<uint32_t>(i))) * c[A - 1];
     int64_t a = 0;
     for (int64_t k = 0; k < A - 1; ++k) a += c[k] <= x;
@@ -168,7 +189,8 @@ static void step_env(const Step& s, int64_t b) {
   int64_t next_ob[64];
   for (int64_t i = 0; i < n; ++i) {
     next_ob[i] = hold[i] ? s.holding_state : s.obs_table[new_target_cell * C + cell[i]];
-    value[i] = s.vmax[run_row + i * s.S + next_ob[i]];
+    const int64_t row = run_row + i * s.S + next_ob[i];
+    value[i] = s.vmax ? s.vmax[row] : row_max(s.q + row * A, A);
   }
   const float discount = s.gamma * (terminated ? 0.0f : 1.0f);
   float fv[64];
@@ -200,10 +222,17 @@ static void step_env(const Step& s, int64_t b) {
     const float q_taken = s.q[entry];
     float d = (r + discount * fv[i]) - q_taken;
     if (s.has_scale) d = d * s.scale;
+    const float weight = update ? 1.0f : 0.0f;
+    if (s.E == 1) {  // one env per run: no other sample hits this entry (the store of _step_unique)
+      const float change = (q_taken + (s.alpha * d) * weight) - q_taken;
+      s.q[entry] = q_taken + (s.alpha * d) * weight;
+      add_update_stats(s, sample, weight, change);
+      continue;
+    }
     s.index[sample] = entry;
     s.q_old[sample] = q_taken;
     s.delta[sample] = d;
-    s.weight[sample] = update ? 1.0f : 0.0f;
+    s.weight[sample] = weight;
   }
 
   // 5. episode metrics (TrainingMetrics.record's first half).
@@ -239,31 +268,73 @@ static void step_env(const Step& s, int64_t b) {
   for (int64_t i = 0; i < n; ++i) ob[i] = next_ob[i];
 }
 
+template <int64_t N>
+static void for_each_env(const Step& s) {
+#pragma omp parallel for schedule(static)
+  for (int64_t b = 0; b < s.B; ++b) step_env<N>(s, b);
+}
+
+// The mean rule (TabularQUpdate._scatter_mean): each entry moves by alpha times the mean TD
+// error of its samples. Every entry's sums are taken in sample order, as ATen's index_add_
+// takes them. A robot's entries are its own block of the table, hit only by its own samples
+// (k = b n + i), so the threads split the robots: each walks the environments in order for
+// its robots, and no two threads touch one entry (or one cache line of the table).
+static inline float share_of(const Step& s, int64_t k) {  // weight / clamp_min(count, 1)
+  float count = s.counts[s.index[k]];
+  if (count < 1.0f) count = 1.0f;
+  return s.weight[k] / count;
+}
+
+// The robots [first, last) of this thread, when the threads split the robots.
+#define FOR_THIS_THREADS_ROBOTS(first, last)                                         \
+  const int64_t threads = omp_get_num_threads(), thread = omp_get_thread_num();     \
+  const int64_t first = s.n * thread / threads, last = s.n * (thread + 1) / threads
+
+static void scatter_mean(const Step& s) {
+  const int64_t n = s.n;
+#pragma omp parallel
+  {
+    FOR_THIS_THREADS_ROBOTS(first, last);
+    for (int64_t b = 0; b < s.B; ++b)
+      for (int64_t i = first; i < last; ++i) s.counts[s.index[b * n + i]] += s.weight[b * n + i];
+    for (int64_t b = 0; b < s.B; ++b)
+      for (int64_t i = first; i < last; ++i) {
+        const int64_t k = b * n + i;
+        s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k);
+      }
+  }
+}
+
+extern "C" {
+
 // The largest n the per-environment buffers above hold.
 int64_t dcm_native_max_robots() { return 64; }
 
 void dcm_native_moving_target_step(const Step* step) {
   const Step& s = *step;
-  const int64_t N = s.B * s.n;
-#pragma omp parallel for schedule(static)
-  for (int64_t b = 0; b < s.B; ++b) step_env(s, b);
-  // The mean rule: each entry moves by alpha times the mean TD error of its samples
-  // (TabularQUpdate._scatter_mean), every sum in sample order.
-  for (int64_t k = 0; k < N; ++k) s.counts[s.index[k]] += s.weight[k];
-  for (int64_t k = 0; k < N; ++k) {
-    float count = s.counts[s.index[k]];
-    if (count < 1.0f) count = 1.0f;
-    s.weight[k] = s.weight[k] / count;  // from here on: the sample's share
+  switch (s.n) {  // the common team sizes, unrolled
+    case 2: for_each_env<2>(s); break;
+    case 4: for_each_env<4>(s); break;
+    case 8: for_each_env<8>(s); break;
+    default: for_each_env<0>(s);
   }
-  for (int64_t k = 0; k < N; ++k) s.counts[s.index[k]] = 0.0f;
-  for (int64_t k = 0; k < N; ++k) s.q[s.index[k]] += (s.alpha * s.delta[k]) * s.weight[k];
-#pragma omp parallel for schedule(static)
-  for (int64_t k = 0; k < N; ++k) {
-    const float dq = s.q[s.index[k]] - s.q_old[k];
-    const float weighted = s.weight[k] * dq;
-    s.dq[k] += weighted;
-    s.dq[s.dq_stride + k] += std::fabs(weighted);
-    s.dq[2 * s.dq_stride + k] += s.weight[k];
+  if (s.E == 1) return;  // each run's one env updated its own entries in place
+  scatter_mean(s);
+  const int64_t N = s.B * s.n, entries = (s.B / s.E) * s.n * s.S * s.A;
+#pragma omp parallel
+  {
+#pragma omp for schedule(static)
+    for (int64_t k = 0; k < N; ++k) add_update_stats(s, k, share_of(s, k), s.q[s.index[k]] - s.q_old[k]);
+    // The scratch back to zero: all of it when that is less work than the samples' entries,
+    // else those entries, each thread its robots'.
+    if (entries <= 8 * N) {
+#pragma omp for schedule(static)
+      for (int64_t e = 0; e < entries; ++e) s.counts[e] = 0.0f;
+    } else {
+      FOR_THIS_THREADS_ROBOTS(first, last);
+      for (int64_t b = 0; b < s.B; ++b)
+        for (int64_t i = first; i < last; ++i) s.counts[s.index[b * s.n + i]] = 0.0f;
+    }
   }
 }
 

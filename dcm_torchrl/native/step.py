@@ -27,6 +27,7 @@ from dcm_torchrl.modules.exploration import BoltzmannPolicy
 from dcm_torchrl.native.build import NativeUnavailable, load
 from dcm_torchrl.objectives import DCMLoss, TabularQUpdate
 from dcm_torchrl.objectives.correlation import StaticCorrelation
+from dcm_torchrl.ops import take_rows
 from dcm_torchrl.rng import MASK32, CounterRNG, mix32_int
 
 _I64, _F32, _U32 = ctypes.c_int64, ctypes.c_float, ctypes.c_uint32
@@ -52,7 +53,9 @@ class _Step(ctypes.Structure):
         *_fields(_I64, "target_moves"),
         *_fields(_P, "env_keys", "policy_keys"),
         *_fields(_U32, "move_salt", "spawn_salt", "policy_salt"),
-        *_fields(_P, "q", "cum", "vmax", "counts"),
+        *_fields(_P, "q", "cum"),
+        *_fields(_I64, "cum_per_sample"),
+        *_fields(_P, "vmax", "counts"),
         *_fields(_F32, "mix_a", "mix_b"),
         *_fields(_I64, "mix_kind", "waiting_mode"),
         *_fields(_F32, "waiting_reward", "gamma", "alpha", "scale"),
@@ -202,9 +205,15 @@ class NativeStep:
     def __call__(self) -> None:
         env, learner, metrics, s = self.env, self.learner, self.metrics, self._struct
         state = self._own_state()
+        # What depends only on a row, once per table row when the batch has more samples than
+        # the table has rows (TabularLearner.act's rule), else once per sample's row.
         table = learner.q_table.flat_rows().detach()  # [R n S, A]
-        cum = learner.policy.cumulative_rows(table).contiguous()  # [R n S, A]
-        vmax = table.amax(-1).contiguous()  # [R n S]
+        rows = learner.q_table.rows(env._obs)  # [B, n]
+        per_row = learner.q_table.has_fewer_rows_than(rows)
+        cum = learner.policy.cumulative_rows(table if per_row else take_rows(table, rows))
+        cum = cum.contiguous()  # held until the call returns, as every tensor passed
+        vmax = table.amax(-1) if per_row else None  # [R n S]; else each row's max in the C++
+        s.cum_per_sample = int(not per_row)
         scale = learner.update_rule._scale
         s.has_scale, s.scale = (0, 1.0) if scale is None else (1, scale.host)
         env_clock, policy_clock = env.rng.counter, self.policy_rng.counter
@@ -221,13 +230,13 @@ class NativeStep:
             ("policy_keys", self.policy_rng.keys),
             ("q", learner.q_table.table),
             ("cum", cum),
-            ("vmax", vmax),
             ("ret", metrics._return),
             ("length", metrics._length),
             ("episode_sums", metrics._episode_sums),
             ("dq", metrics._dq),
         ):
             setattr(s, name, tensor.data_ptr())
+        s.vmax = None if vmax is None else vmax.data_ptr()
         s.dq_stride = metrics._dq[0].numel()
         self.library.dcm_native_moving_target_step(ctypes.byref(s))
         env.rng.advance()
