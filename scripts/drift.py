@@ -1,7 +1,9 @@
-"""Eager against ``compile=true``, step for step: how long the fused step stays bit-identical.
+"""Eager against ``compile=true`` (or ``native=true``), step for step: how long they stay
+bit-identical.
 
     python scripts/drift.py robots=8 num_envs=16384 --steps 1000
     python scripts/drift.py robots=8 num_envs=1 runs=1024 --steps 3000 --check-every 500
+    python scripts/drift.py robots=8 num_envs=16384 --steps 3000 --against native
 
 Arguments without ``--`` are ``train.py`` overrides (its defaults otherwise, without greedy
 evaluations). Both trainers are built from the same configuration and trained side by side;
@@ -14,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dcm_torchrl.benchmark.drift import measure_drift
+from dcm_torchrl.benchmark.drift import AGAINST, measure_drift
 from dcm_torchrl.compose import compose_config
 from dcm_torchrl.io import write_json
 
@@ -24,6 +26,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("overrides", nargs="*", help="train.py overrides, e.g. robots=8")
     parser.add_argument("--steps", type=int, default=1000, help="joint steps (default 1000)")
     parser.add_argument("--check-every", type=int, default=100, help="steps between checks")
+    parser.add_argument(
+        "--against", choices=AGAINST, default="compiled", help="the step compared with eager"
+    )
     parser.add_argument("--out", help="write the result as JSON to this file")
     args = parser.parse_args(argv)
     bad = [o for o in args.overrides if "=" not in o]
@@ -39,9 +44,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     cfg = compose_config(["eval_interval=0", "progress=false", *args.overrides]).config
-    r = measure_drift(cfg, args.steps, args.check_every)
+    r = measure_drift(cfg, args.steps, args.check_every, args.against)
     first = "none" if r["first_difference"] is None else f"by step {r['first_difference']}"
     print(
+        f"against `{args.against}`:\n\n"
         "| overrides | envs | runs | n | steps | agent-steps | equal through step | first "
         "difference | Q entries differing at the end | runs differing | max abs difference |\n"
         "|---|---:|---:|---:|---:|---:|---:|---|---:|---:|---:|\n"

@@ -112,7 +112,7 @@ def test_a_native_run_resumes_bitwise(tmp_path):
 @pytest.mark.parametrize(
     "overrides, reason",
     [
-        (["env=box_pushing"], "the moving target's, not env=box_pushing's"),
+        (["env=box_pushing"], "MovingTargetEnv's, not BoxPushingEnv's (env=box_pushing)"),
         (["algo=vdn"], "DCM's target (algo=dcm, iql), not VDNLoss's"),
         (["algo=hysteretic"], "no hysteresis"),
         (["algo.exploration=epsilon_greedy"], "Boltzmann actions"),
@@ -160,3 +160,15 @@ def test_the_library_is_built_once_and_cached(monkeypatch, tmp_path):
         assert build.build() == path
     assert path.stat().st_mtime_ns == stamp
     assert [p.name for p in path.parent.iterdir()] == [path.name]  # no partial file left
+
+
+def test_the_drift_script_compares_eager_and_native(capsys):
+    from helpers import load_script
+
+    drift = load_script("drift")
+    result = drift.main(["robots=8", "num_envs=64", "--steps", "200", "--against", "native"])
+    assert result["against"] == "native" and result["equal_at_end"]
+    assert result["first_difference"] is None and result["equal_until"] == 200
+    assert "against `native`" in capsys.readouterr().out
+    with pytest.warns(UserWarning), pytest.raises(ValueError, match="native does not apply"):
+        drift.main(["env=box_pushing", "--steps", "5", "--against", "native"])

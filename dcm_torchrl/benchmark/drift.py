@@ -1,4 +1,5 @@
-"""How long the fused step (``compile=true``) stays equal to the eager one, measured.
+"""How long the fused step (``compile=true``), or the native one (``native=true``), stays equal
+to the eager one, measured.
 
 ``tests/test_compile.py`` holds the two equal bit for bit on small cases (60 steps, a few
 hundred environments). Inductor's ``exp`` differs from ATen's by one unit in the last place on
@@ -7,7 +8,9 @@ unit (about ``2**-24`` of such draws), and from then on the two runs part. How o
 happens at a real scale is a number, not an argument: :func:`compare_step_for_step` trains
 two trainers of one configuration side by side and compares everything they hold (the Q
 tables, the env state, the random clocks) every ``check_every`` steps; ``scripts/drift.py``
-is its command line.
+is its command line. The native step makes every float operation of the eager one in its
+order, with the policy's weights computed by torch itself, so it should never part; the same
+comparison says whether it does.
 """
 
 from __future__ import annotations
@@ -89,15 +92,24 @@ def compare_step_for_step(
     }
 
 
-def measure_drift(cfg, steps: int, check_every: int = 100) -> dict:
+#: What :func:`measure_drift` compares the eager step with.
+AGAINST = ("compiled", "native")
+
+
+def measure_drift(cfg, steps: int, check_every: int = 100, against: str = "compiled") -> dict:
     """:func:`compare_step_for_step` of ``cfg`` (a ``TrainConfig``) eager against the same
-    configuration with ``compile=true`` (which the config refuses for a network learner); the
-    first step (the compile) is timed apart."""
-    eager = Trainer(dataclasses.replace(cfg, compile=False))
-    compiled = Trainer(dataclasses.replace(cfg, compile=True))
+    configuration with ``compile=true`` (which the config refuses for a network learner) or
+    ``native=true`` (``against``); the first step (a compile) is timed apart."""
+    if against not in AGAINST:
+        raise ValueError(f"against={against!r}: one of {', '.join(AGAINST)}")
+    eager = Trainer(dataclasses.replace(cfg, compile=False, native=False))
+    changed = {"compile": True} if against == "compiled" else {"native": True}
+    other = Trainer(dataclasses.replace(cfg, **changed))
+    if other.step_impl != against:
+        raise ValueError(f"{against} does not apply to this configuration (it warned why)")
     start = time.perf_counter()
-    compiled.train_step()  # the compile
+    other.train_step()  # the compile, if any
     compile_seconds = time.perf_counter() - start
     eager.train_step()
-    result = compare_step_for_step(eager, compiled, steps, check_every, taken=1)
-    return {**result, "compile_seconds": compile_seconds}
+    result = compare_step_for_step(eager, other, steps, check_every, taken=1)
+    return {**result, "against": against, "compile_seconds": compile_seconds}

@@ -85,15 +85,14 @@ def unsupported(trainer) -> str | None:
     """Why the native step does not apply to ``trainer`` (a phrase naming the setting), or
     None when it does."""
     env, learner = trainer.env, trainer.learner
-    if not isinstance(env, MovingTargetEnv):
-        return f"the native step is the moving target's, not env={env.config.name}'s"
+    # Exact classes: a subclass may change a rule (a reward, the update) that the C++ restates.
+    if type(env) is not MovingTargetEnv:
+        return f"the native step is MovingTargetEnv's, not {type(env).__name__}'s (env={env.config.name})"
     if env.encoding != "index":
         return f"the native step reads index observations, not env.encoding={env.encoding}"
     if env.device.type != "cpu":
         return f"the native step is CPU code, not device={env.device}"
-    if not isinstance(learner, TabularLearner) or not isinstance(
-        learner.update_rule, TabularQUpdate
-    ):
+    if type(learner) is not TabularLearner or type(learner.update_rule) is not TabularQUpdate:
         return "the native step is the tabular update of a learning algorithm (q=table)"
     loss, update, policy, table = learner.loss, learner.update_rule, learner.policy, learner.q_table
     if type(loss) is not DCMLoss:
