@@ -86,6 +86,8 @@ def test_the_package_list_is_complete():
 def test_every_conf_yaml_is_package_data():
     declared = set()
     for package, patterns in setuptools_config()["package-data"].items():
+        if package != "dcm_torchrl.conf":
+            continue
         directory = source_dir(package)
         for pattern in patterns:
             declared |= {
@@ -140,3 +142,4 @@ def test_the_wheel_holds_every_conf_yaml_and_module(tmp_path):
     } == conf_yamls()
     modules = {p.relative_to(ROOT).as_posix() for p in (ROOT / "dcm_torchrl").rglob("*.py")}
     assert modules <= names
+    assert "dcm_torchrl/native/moving_target_step.cpp" in names  # built at first use

@@ -119,10 +119,11 @@ def test_a_native_run_resumes_bitwise(tmp_path):
         (["grid.algo.alpha=[0.1,0.5]"], "a grid's per-run values"),
         (["q=mlp", "q.learning_starts=10", "q.batch_size=8"], "index observations"),
         (["algo=reference"], "tabular update"),
+        (["robots=5"], "robots=5 takes another order"),  # ATen adds 5 in 4 lanes, then the 5th
     ],
 )
 def test_what_the_native_step_does_not_cover_trains_on_the_torch_step(overrides, reason):
-    common = [*overrides, "robots=2", "num_envs=4", "total_steps=30", "eval_interval=0"]
+    common = ["robots=2", *overrides, "num_envs=4", "total_steps=30", "eval_interval=0"]
     with pytest.warns(UserWarning, match=f"native=true: .*{re.escape(reason)}.*eager torch step"):
         trainer = Trainer(config(*common, "native=true"))
     assert trainer.step_impl == "eager"
@@ -172,3 +173,19 @@ def test_the_drift_script_compares_eager_and_native(capsys):
     assert "against `native`" in capsys.readouterr().out
     with pytest.warns(UserWarning), pytest.raises(ValueError, match="native does not apply"):
         drift.main(["env=box_pushing", "--steps", "5", "--against", "native"])
+
+
+def test_one_thread_trains_as_two():
+    """The threads split environments and robots, never one entry's sum: their number
+    changes no number."""
+    common = ["robots=8", "num_envs=64", "total_steps=60", "log_interval=20", "eval_interval=0"]
+    torch_step = Trainer(config(*common))
+    torch_step.train()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        native = Trainer(config(*common, "native=true"))
+        native.train()
+    finally:
+        torch.set_num_threads(threads)
+    assert_same_training(native, torch_step)

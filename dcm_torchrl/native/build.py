@@ -93,6 +93,7 @@ def load() -> ctypes.CDLL:
         except OSError as error:
             raise NativeUnavailable(f"the native step's library did not load: {error}") from error
         library.dcm_native_max_robots.restype = ctypes.c_int64
+        library.dcm_native_threads.restype = ctypes.c_int64
         library.dcm_native_moving_target_step.restype = None
         _LIBRARY = library
     return _LIBRARY

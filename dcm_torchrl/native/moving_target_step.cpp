@@ -18,6 +18,7 @@
 // Built at first use by dcm_torchrl/native/build.py with -ffp-contract=off (no fused
 // multiply-add: eager torch rounds every product) and no fast-math.
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 
@@ -80,7 +81,10 @@ struct Step {
   const float* cum;
   int64_t cum_per_sample;
   const float* vmax;   // [R n S] max_a Q of every row; null: taken from the row here
-  float* counts;       // [R n S A] scratch, zero on entry and on exit
+  // [count_slots, R n S A] scratch, zero on entry and on exit: each thread of the environment
+  // loop counts its samples' entries in a slot of its own (sums of ones, exact in any order).
+  float* counts;
+  int64_t count_slots;
   float mix_a, mix_b;  // f = a I + b 11^T
   int64_t mix_kind;    // 0: a x + b sum (tensor form), 1: x, 2: a x, 3: b sum, 4: a x + b sum
   int64_t waiting_mode;  // 0 frozen, 1 excluded, 2 learn
@@ -129,7 +133,7 @@ static inline void add_update_stats(const Step& s, int64_t k, float share, float
 
 // One environment's step; N > 0: the team size known at compile time (its loops unrolled).
 template <int64_t N>
-static void step_env(const Step& s, int64_t b) {
+static void step_env(const Step& s, int64_t b, float* counts) {
   const int64_t n = N > 0 ? N : s.n, A = s.A, K = s.K, C = s.C, G = s.G;
   const int64_t run_row = (b / s.E) * n * s.S;  // first table row of this env's run
   int64_t* pos = s.position + b * n * 2;
@@ -229,6 +233,7 @@ static void step_env(const Step& s, int64_t b) {
       add_update_stats(s, sample, weight, change);
       continue;
     }
+    counts[entry] += weight;
     s.index[sample] = entry;
     s.q_old[sample] = q_taken;
     s.delta[sample] = d;
@@ -268,10 +273,18 @@ static void step_env(const Step& s, int64_t b) {
   for (int64_t i = 0; i < n; ++i) ob[i] = next_ob[i];
 }
 
+static inline int64_t table_entries(const Step& s) { return (s.B / s.E) * s.n * s.S * s.A; }
+
 template <int64_t N>
 static void for_each_env(const Step& s) {
-#pragma omp parallel for schedule(static)
-  for (int64_t b = 0; b < s.B; ++b) step_env<N>(s, b);
+  // At most one thread per count slot (torch.set_num_threads may have raised the count since).
+  const int threads = static_cast<int>(std::min<int64_t>(s.count_slots, omp_get_max_threads()));
+#pragma omp parallel num_threads(threads)
+  {
+    float* counts = s.counts + omp_get_thread_num() * table_entries(s);
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < s.B; ++b) step_env<N>(s, b, counts);
+  }
 }
 
 // The mean rule (TabularQUpdate._scatter_mean): each entry moves by alpha times the mean TD
@@ -280,7 +293,9 @@ static void for_each_env(const Step& s) {
 // (k = b n + i), so the threads split the robots: each walks the environments in order for
 // its robots, and no two threads touch one entry (or one cache line of the table).
 static inline float share_of(const Step& s, int64_t k) {  // weight / clamp_min(count, 1)
-  float count = s.counts[s.index[k]];
+  float count = 0.0f;
+  for (int64_t slot = 0; slot < s.count_slots; ++slot)
+    count += s.counts[slot * table_entries(s) + s.index[k]];
   if (count < 1.0f) count = 1.0f;
   return s.weight[k] / count;
 }
@@ -296,8 +311,6 @@ static void scatter_mean(const Step& s) {
   {
     FOR_THIS_THREADS_ROBOTS(first, last);
     for (int64_t b = 0; b < s.B; ++b)
-      for (int64_t i = first; i < last; ++i) s.counts[s.index[b * n + i]] += s.weight[b * n + i];
-    for (int64_t b = 0; b < s.B; ++b)
       for (int64_t i = first; i < last; ++i) {
         const int64_t k = b * n + i;
         s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k);
@@ -310,6 +323,9 @@ extern "C" {
 // The largest n the per-environment buffers above hold.
 int64_t dcm_native_max_robots() { return 64; }
 
+// How many threads an OpenMP region starts here (the slots of the count scratch).
+int64_t dcm_native_threads() { return omp_get_max_threads(); }
+
 void dcm_native_moving_target_step(const Step* step) {
   const Step& s = *step;
   switch (s.n) {  // the common team sizes, unrolled
@@ -320,20 +336,22 @@ void dcm_native_moving_target_step(const Step* step) {
   }
   if (s.E == 1) return;  // each run's one env updated its own entries in place
   scatter_mean(s);
-  const int64_t N = s.B * s.n, entries = (s.B / s.E) * s.n * s.S * s.A;
+  const int64_t N = s.B * s.n, entries = table_entries(s);
 #pragma omp parallel
   {
 #pragma omp for schedule(static)
     for (int64_t k = 0; k < N; ++k) add_update_stats(s, k, share_of(s, k), s.q[s.index[k]] - s.q_old[k]);
     // The scratch back to zero: all of it when that is less work than the samples' entries,
     // else those entries, each thread its robots'.
-    if (entries <= 8 * N) {
+    if (entries * s.count_slots <= 8 * N) {
 #pragma omp for schedule(static)
-      for (int64_t e = 0; e < entries; ++e) s.counts[e] = 0.0f;
+      for (int64_t e = 0; e < entries * s.count_slots; ++e) s.counts[e] = 0.0f;
     } else {
       FOR_THIS_THREADS_ROBOTS(first, last);
       for (int64_t b = 0; b < s.B; ++b)
-        for (int64_t i = first; i < last; ++i) s.counts[s.index[b * s.n + i]] = 0.0f;
+        for (int64_t i = first; i < last; ++i)
+          for (int64_t slot = 0; slot < s.count_slots; ++slot)
+            s.counts[slot * entries + s.index[b * s.n + i]] = 0.0f;
     }
   }
 }

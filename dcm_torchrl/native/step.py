@@ -18,6 +18,7 @@ _ActionSelector.cumulative_rows`, the one statement of the exploration formula) 
 from __future__ import annotations
 
 import ctypes
+import functools
 
 import torch
 
@@ -56,6 +57,7 @@ class _Step(ctypes.Structure):
         *_fields(_P, "q", "cum"),
         *_fields(_I64, "cum_per_sample"),
         *_fields(_P, "vmax", "counts"),
+        *_fields(_I64, "count_slots"),
         *_fields(_F32, "mix_a", "mix_b"),
         *_fields(_I64, "mix_kind", "waiting_mode"),
         *_fields(_F32, "waiting_reward", "gamma", "alpha", "scale"),
@@ -110,7 +112,29 @@ def unsupported(trainer) -> str | None:
     most = load().dcm_native_max_robots()
     if env.n_robots > most:
         return f"the native step holds at most {most} robots, not robots={env.n_robots}"
+    if not sums_left_to_right(env.n_robots):
+        return (
+            f"the native step adds the robots' values left to right, and this torch's sum over "
+            f"robots={env.n_robots} takes another order (on this CPU it agrees for 1-4 and 8)"
+        )
     return None
+
+
+@functools.cache
+def sums_left_to_right(n: int) -> bool:
+    """Whether ATen's float32 ``sum(-1)`` and ``mean(-1)`` of a ``[B, n]`` tensor add each row
+    left to right, as the native step does (DCM's mix, the metrics' mean return).
+
+    ATen's order depends on ``n`` and on the CPU's vector width (here: left to right for
+    ``n <= 4`` and ``n = 8``, not for 5-7 or above 8), so it is checked on this machine, on
+    values whose sums round differently in any other order, rather than assumed.
+    """
+    generator = torch.Generator().manual_seed(0)
+    x = torch.randn(4096, n, generator=generator) * torch.logspace(0, 6, n)  # [4096, n]
+    total = x[:, 0].clone()
+    for j in range(1, n):
+        total += x[:, j]
+    return torch.equal(x.sum(-1), total) and torch.equal(x.mean(-1), total / n)
 
 
 def native_step(trainer):
@@ -156,17 +180,18 @@ class NativeStep:
             "obs_table": env._observe(grid).reshape(-1).contiguous(),  # [C * C]
         }
         empty = torch.empty
+        slots = self.library.dcm_native_threads()  # one count scratch per thread
         self._scratch = {
             "index": empty(B * n, dtype=torch.int64),
             "q_old": empty(B * n),
             "delta": empty(B * n),
             "weight": empty(B * n),
-            "counts": torch.zeros(table.table.numel()),
+            "counts": torch.zeros(slots, table.table.numel()),
         }
         form = loss.correlation.form
         s = self._struct = _Step()
         s.B, s.n, s.A, s.E, s.S = B, n, table.n_actions, B // table.n_runs, table.n_states
-        s.C, s.G, s.K = C, G, lookup.n_moves
+        s.C, s.G, s.K, s.count_slots = C, G, lookup.n_moves, slots
         s.target_choices, s.max_steps, s.holding_state = (
             lookup.n_moves,
             env.max_steps,
