@@ -64,7 +64,7 @@ def assert_same_training(native: Trainer, torch_step: Trainer) -> None:
 
 @pytest.mark.parametrize("overrides", CASES, ids=lambda o: " ".join(o))
 def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
-    common = [*overrides, "total_steps=150", "log_interval=25", "eval_interval=75"]
+    common = [*overrides, "total_steps=150", "log_interval=25", "eval_interval=75", "eval_steps=40"]
     torch_step = Trainer(config(*common))
     native = Trainer(config(*common, "native=true"))
     torch_step.train()
@@ -188,4 +188,31 @@ def test_one_thread_trains_as_two():
         native.train()
     finally:
         torch.set_num_threads(threads)
+    assert_same_training(native, torch_step)
+
+
+@pytest.mark.parametrize(
+    "overrides, reason",
+    [
+        (["env.grid_size=33"], "grids up to 32, not env.grid_size=33"),
+        (["env.grab_reward=1e39"], "env.grab_reward=1e+39"),
+        (["algo.waiting=learn", "algo.waiting_reward=-1e39"], "algo.waiting_reward=-1e+39"),
+    ],
+)
+def test_what_the_native_step_would_compute_otherwise_is_refused(overrides, reason):
+    with pytest.warns(UserWarning, match=re.escape(reason)):
+        trainer = Trainer(config("robots=2", "num_envs=4", *overrides, "native=true"))
+    assert trainer.step_impl == "eager"
+
+
+def test_acting_on_another_batch_size_between_steps_changes_nothing():
+    """An act on one environment's observations re-sizes the policy's keys; the next native
+    step must draw with the batch's own keys again."""
+    common = ["robots=4", "num_envs=16", "total_steps=40", "log_interval=20", "eval_interval=0"]
+    torch_step, native = Trainer(config(*common)), Trainer(config(*common, "native=true"))
+    for k in range(40):
+        for trainer in (torch_step, native):
+            trainer.train_step()
+            if k % 7 == 3:
+                trainer.learner.policy.sample(torch.zeros(1, 4, 4))  # advances its clock too
     assert_same_training(native, torch_step)

@@ -181,7 +181,7 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   }
   bool terminated = true;
   for (int64_t i = 0; i < n; ++i) {
-    reward[i] = reward[i] + (grabbed[i] ? s.grab_reward : 0.0f);
+    reward[i] = reward[i] + s.grab_reward * (grabbed[i] ? 1.0f : 0.0f);  // as torch: inf * 0 = NaN
     terminated = terminated && hold[i];
   }
   const int64_t steps = s.step_count[b] + 1;

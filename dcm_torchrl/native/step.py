@@ -35,6 +35,10 @@ _I64, _F32, _U32 = ctypes.c_int64, ctypes.c_float, ctypes.c_uint32
 _P = ctypes.c_void_p
 _GOLDEN = 0x9E3779B9
 STATE_KEYS = ("position", "target", "waiting", "step_count")
+#: The largest grid side the native step takes: its observation table has ``(G^2)^2`` entries
+#: (8 MB at 32), where the torch step observes by arithmetic.
+MAX_GRID_SIZE = 32
+FLOAT32_MAX = torch.finfo(torch.float32).max
 WAITING_MODES = {"frozen": 0, "excluded": 1, "learn": 2}
 
 
@@ -90,6 +94,11 @@ def unsupported(trainer) -> str | None:
     # Exact classes: a subclass may change a rule (a reward, the update) that the C++ restates.
     if type(env) is not MovingTargetEnv:
         return f"the native step is MovingTargetEnv's, not {type(env).__name__}'s (env={env.config.name})"
+    if env.grid_size > MAX_GRID_SIZE:
+        return (
+            f"the native step's observation table holds (grid_size^2)^2 cells, so grids up to "
+            f"{MAX_GRID_SIZE}, not env.grid_size={env.grid_size}"
+        )
     if env.encoding != "index":
         return f"the native step reads index observations, not env.encoding={env.encoding}"
     if env.device.type != "cpu":
@@ -109,6 +118,10 @@ def unsupported(trainer) -> str | None:
         return "the native step draws Boltzmann actions (algo.exploration=boltzmann)"
     if table.table.dtype != torch.float32:
         return f"the native step is float32 code, not a {table.table.dtype} table"
+    numbers = {"env.grab_reward": env.grab_reward, "algo.waiting_reward": loss.waiting_reward}
+    for key, value in numbers.items():  # torch refuses them or makes NaN; the C++ would not
+        if not abs(value) <= FLOAT32_MAX:
+            return f"the native step takes float32 numbers, not {key}={value}"
     most = load().dcm_native_max_robots()
     if env.n_robots > most:
         return f"the native step holds at most {most} robots, not robots={env.n_robots}"
@@ -154,7 +167,9 @@ class NativeStep:
     It reads and writes the same tensors as the torch step (the env's state and observation,
     the table, the metrics' accumulators, both random clocks), so a checkpoint, an evaluation
     or a torch step can come between any two native steps. It returns nothing: the trainer
-    keeps no transition.
+    keeps no transition. Unlike the torch step, which makes new state tensors every step, it
+    writes the env's state and observation **in place**: clone what you keep of
+    ``env.state`` or ``env.observation()`` between steps.
     """
 
     def __init__(self, trainer):
@@ -229,6 +244,10 @@ class NativeStep:
     def __call__(self) -> None:
         env, learner, metrics, s = self.env, self.learner, self.metrics, self._struct
         state = self._own_state()
+        # The policy's keys for this batch (an act on another batch size re-sizes them).
+        self.policy_rng = learner.policy.generator_for(env.num_envs)
+        if env.rng.keys.numel() != env.num_envs:
+            raise RuntimeError(f"the env has {env.rng.keys.numel()} keys for {env.num_envs} envs")
         # What depends only on a row, once per table row when the batch has more samples than
         # the table has rows (TabularLearner.act's rule), else once per sample's row.
         table = learner.q_table.flat_rows().detach()  # [R n S, A]
