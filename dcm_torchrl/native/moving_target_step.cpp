@@ -91,8 +91,13 @@ struct Step {
   float waiting_reward, gamma, alpha, scale;
   int64_t has_scale;
   // per-sample scratch [B n]
-  int64_t* index;
-  float *q_old, *delta, *weight;
+  // Each sample's entry, TD error and weight (1: updated); narrow, because a step is bound by
+  // memory traffic. Its entry's value before the step: from the copy of the whole table taken
+  // before the step (q_before, when the table is small) or per sample (q_old).
+  int32_t* index;
+  float* delta;
+  uint8_t* weight;
+  float *q_old, *q_before;
   // metrics (TrainingMetrics' accumulators)
   float* ret;           // [B, n]
   float* length;        // [B]
@@ -234,10 +239,10 @@ static void step_env(const Step& s, int64_t b, float* counts) {
       continue;
     }
     counts[entry] += weight;
-    s.index[sample] = entry;
-    s.q_old[sample] = q_taken;
+    s.index[sample] = static_cast<int32_t>(entry);
+    if (s.q_before == nullptr) s.q_old[sample] = q_taken;
     s.delta[sample] = d;
-    s.weight[sample] = weight;
+    s.weight[sample] = update;
   }
 
   // 5. episode metrics (TrainingMetrics.record's first half).
@@ -297,7 +302,7 @@ static inline float share_of(const Step& s, int64_t k) {  // weight / clamp_min(
   for (int64_t slot = 0; slot < s.count_slots; ++slot)
     count += s.counts[slot * table_entries(s) + s.index[k]];
   if (count < 1.0f) count = 1.0f;
-  return s.weight[k] / count;
+  return (s.weight[k] ? 1.0f : 0.0f) / count;
 }
 
 // The robots [first, last) of this thread, when the threads split the robots.
@@ -340,7 +345,10 @@ void dcm_native_moving_target_step(const Step* step) {
 #pragma omp parallel
   {
 #pragma omp for schedule(static)
-    for (int64_t k = 0; k < N; ++k) add_update_stats(s, k, share_of(s, k), s.q[s.index[k]] - s.q_old[k]);
+    for (int64_t k = 0; k < N; ++k) {
+      const float old = s.q_before ? s.q_before[s.index[k]] : s.q_old[k];
+      add_update_stats(s, k, share_of(s, k), s.q[s.index[k]] - old);
+    }
     // The scratch back to zero: all of it when that is less work than the samples' entries,
     // else those entries, each thread its robots'.
     if (entries * s.count_slots <= 8 * N) {

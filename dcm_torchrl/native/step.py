@@ -66,7 +66,7 @@ class _Step(ctypes.Structure):
         *_fields(_I64, "mix_kind", "waiting_mode"),
         *_fields(_F32, "waiting_reward", "gamma", "alpha", "scale"),
         *_fields(_I64, "has_scale"),
-        *_fields(_P, "index", "q_old", "delta", "weight"),
+        *_fields(_P, "index", "delta", "weight", "q_old", "q_before"),
         *_fields(_P, "ret", "length", "episode_sums", "dq"),
         *_fields(_I64, "dq_stride"),
     ]
@@ -116,6 +116,8 @@ def unsupported(trainer) -> str | None:
         return f"the native step has no hysteresis (algo.beta={update.beta})"
     if type(policy) is not BoltzmannPolicy or not hasattr(policy.value, "host"):
         return "the native step draws Boltzmann actions (algo.exploration=boltzmann)"
+    if table.table.numel() >= 2**31:
+        return f"the native step indexes a table of under 2^31 entries, not {table.table.numel()}"
     if table.table.dtype != torch.float32:
         return f"the native step is float32 code, not a {table.table.dtype} table"
     numbers = {"env.grab_reward": env.grab_reward, "algo.waiting_reward": loss.waiting_reward}
@@ -197,12 +199,16 @@ class NativeStep:
         empty = torch.empty
         slots = self.library.dcm_native_threads()  # one count scratch per thread
         self._scratch = {
-            "index": empty(B * n, dtype=torch.int64),
-            "q_old": empty(B * n),
+            "index": empty(B * n, dtype=torch.int32),
             "delta": empty(B * n),
-            "weight": empty(B * n),
+            "weight": empty(B * n, dtype=torch.uint8),
+            "q_old": empty(B * n),
             "counts": torch.zeros(slots, table.table.numel()),
         }
+        # The table before the step, when copying it is less work than a value per sample.
+        entries, samples = table.table.numel(), B * n
+        copy_table = table.n_runs < B and entries <= 8 * samples  # shared, small
+        self._q_before = empty(entries) if copy_table else None
         form = loss.correlation.form
         s = self._struct = _Step()
         s.B, s.n, s.A, s.E, s.S = B, n, table.n_actions, B // table.n_runs, table.n_states
@@ -280,6 +286,9 @@ class NativeStep:
         ):
             setattr(s, name, tensor.data_ptr())
         s.vmax = None if vmax is None else vmax.data_ptr()
+        if self._q_before is not None:
+            self._q_before.copy_(learner.q_table.table.detach().view(-1))
+        s.q_before = None if self._q_before is None else self._q_before.data_ptr()
         s.dq_stride = metrics._dq[0].numel()
         self.library.dcm_native_moving_target_step(ctypes.byref(s))
         env.rng.advance()
