@@ -5,6 +5,7 @@
     python scripts/bench.py --device cuda --batch 1024,16384,65536
     python scripts/bench.py --neural-only          # the neural step (q=mlp) at B = 1024, n = 8
     python scripts/bench.py --sweep-only           # a 90-run grid as one process vs 90 processes
+    python scripts/bench.py --in-turns --batch 16384 --robots 8 --native --compile --repeats 7
 
 An *agent-step* is one robot in one environment advancing one step, so a joint step of ``B``
 environments with ``n`` robots is ``B * n`` agent-steps. Three levels of the package are timed,
@@ -59,7 +60,7 @@ from pathlib import Path
 
 import torch
 
-from dcm_torchrl.benchmark.harness import ratios, run_all, torchrl_robots
+from dcm_torchrl.benchmark.harness import bench_in_turns, ratios, run_all, torchrl_robots
 from dcm_torchrl.benchmark.neural import NEURAL_ENV_OPTIONS
 from dcm_torchrl.benchmark.report import format_report, machine_info
 from dcm_torchrl.benchmark.sweep import bench_sweep
@@ -141,6 +142,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--sweep-only", action="store_true", help="time only the sweep case (no grid of B, n)"
     )
+    parser.add_argument(
+        "--in-turns",
+        action="store_true",
+        help="only (c) and the package's train levels at each B x n (moving target), timed in "
+        "turns, round after round (--repeats rounds): ratios robust to a drifting load",
+    )
     parser.add_argument("--sweep-steps", type=int, default=100_000, help="steps of each run")
     parser.add_argument(
         "--sweep-extra",
@@ -170,8 +177,8 @@ def parse_args(argv=None) -> argparse.Namespace:
             parser.error(f"unknown --neural-obs {o!r}; choose from {list(NEURAL_ENV_OPTIONS)}")
     args.neural = args.neural or args.neural_only
     args.sweep = args.sweep or args.sweep_only
-    args.tabular = not (args.neural_only or args.sweep_only)
-    if args.neural_only or args.sweep_only:
+    args.tabular = not (args.neural_only or args.sweep_only or args.in_turns)
+    if args.neural_only or args.sweep_only or args.in_turns:
         args.no_references = True
     if args.sweep and (args.sweep_steps < 1 or args.sweep_sample < 1):
         parser.error("--sweep-steps and --sweep-sample must be >= 1")
@@ -205,6 +212,11 @@ def main(argv=None) -> int:
     )
     start = time.perf_counter()
     results = run_all(args, device) if args.tabular or args.neural else []
+    in_turns = []
+    if args.in_turns:
+        for B in args.batch:
+            for n in args.robots:
+                in_turns.append(bench_in_turns(B, n, args, device))
     sweep = None
     if args.sweep:
         extra = tuple(args.sweep_extra.split())
@@ -223,6 +235,7 @@ def main(argv=None) -> int:
             "quick": args.quick,
             "compile": args.compile,
             "native": args.native,
+            "in_turns": args.in_turns,
             "runs": args.runs,
             "tabular": args.tabular,
             "neural": args.neural,
@@ -238,6 +251,7 @@ def main(argv=None) -> int:
         },
         "results": results,
         "sweep": sweep,
+        "in_turns": in_turns,
         "ratios": [],
         "wall_s": time.perf_counter() - start,
     }

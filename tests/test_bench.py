@@ -964,3 +964,22 @@ def test_ab_measures_the_checkout_it_is_given(tmp_path):
     install cannot be timed in place of the code under test."""
     with pytest.raises(SystemExit, match="not the checkout"):
         _load_script("ab").measure(str(tmp_path))
+
+
+def test_in_turns_times_careful_and_the_train_levels_round_after_round(tmp_path):
+    """``--in-turns``: (c), eager and native in turns, each round's ratio to (c) as measured,
+    and the table shows their median and range; nothing else is timed."""
+    run = _run_main(["--in-turns", "--batch", "64", "--robots", "2", "--native",
+                     "--repeats", "3", "--seconds", "0.02", "--out", str(tmp_path)])  # fmt: skip
+    assert run["rc"] == 0 and run["data"]["results"] == []
+    (row,) = run["data"]["in_turns"]
+    rates = row["agent_steps_per_s"]
+    assert set(rates) == {"careful", "train", "native"} and all(len(v) == 3 for v in rates.values())
+    for level in ("train", "native"):
+        expected = [x / c for x, c in zip(rates[level], rates["careful"], strict=True)]
+        assert row["vs_careful"][level] == pytest.approx(expected)
+    (cells,) = _tables(run["md"])[
+        "Against the careful reference (c), timed in turns (moving target)"
+    ]
+    x = row["vs_careful"]["native"]
+    assert cells["native"] == f"{fmt_ratio(statistics.median(x))} ({min(x):.2f}-{max(x):.2f})"

@@ -194,7 +194,6 @@ def test_one_thread_trains_as_two():
 @pytest.mark.parametrize(
     "overrides, reason",
     [
-        (["env.grid_size=33"], "grids up to 32, not env.grid_size=33"),
         (["env.grab_reward=1e39"], "env.grab_reward=1e+39"),
         (["algo.waiting=learn", "algo.waiting_reward=-1e39"], "algo.waiting_reward=-1e+39"),
     ],

@@ -89,6 +89,65 @@ def measure(
     return {"iters": iters, "times_s": times, "per_iter_s": statistics.median(times) / iters}
 
 
+def measure_in_turns(
+    steps: dict[str, Callable[[int], object]], *, seconds: float, rounds: int, device
+) -> dict[str, list[float]]:
+    """Per-iteration times of several steps, measured in turns: each round times every step
+    once (``~seconds`` each, iterations calibrated by :func:`measure`), so that a round's
+    ratios compare steps under the same load. On a shared machine the load drifts over a
+    benchmark's minutes; ratios of measurements taken minutes apart drift with it."""
+    iters = {
+        name: measure(fn, seconds=seconds, repeats=1, device=device)["iters"]
+        for name, fn in steps.items()
+    }
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    i = 0
+    for _ in range(rounds):
+        for name, fn in steps.items():
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            for _ in range(iters[name]):
+                fn(i)
+                i += 1
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            times[name].append((time.perf_counter() - t0) / iters[name])
+    return times
+
+
+def bench_in_turns(B: int, n: int, args, device) -> dict:
+    """The careful reference (c) and the package's training steps (eager ``train``; compiled
+    and native with ``--compile`` / ``--native``) at ``B`` environments and ``n`` robots,
+    timed in turns (:func:`measure_in_turns`); each round's throughput ratio to (c)."""
+    cfg = train_config("moving_target", B, n, device)
+    ref = CarefulMovingTarget(B, n, device=device, seed=0)
+    steps: dict[str, Callable[[int], object]] = {"careful": lambda i: ref.train_step()}
+    trainers = {"train": Trainer(cfg)}
+    if args.compile:
+        trainers[COMPILED] = Trainer(dataclasses.replace(cfg, compile=True))
+        trainers[COMPILED].train_step()  # compiles (not timed)
+    if getattr(args, "native", False):
+        native = Trainer(dataclasses.replace(cfg, native=True))
+        if native.step_impl == "native":
+            trainers[NATIVE] = native
+    for level, trainer in trainers.items():
+        steps[level] = lambda i, t=trainer: t.train_step()
+    times = measure_in_turns(steps, seconds=args.seconds, rounds=args.repeats, device=device)
+    careful = times["careful"]
+    return {
+        "B": B,
+        "n": n,
+        "agent_steps_per_s": {k: [B * n / t for t in v] for k, v in times.items()},
+        "vs_careful": {
+            k: [c / t for c, t in zip(careful, v, strict=True)]
+            for k, v in times.items()
+            if k != "careful"
+        },
+        "load_1min": os.getloadavg()[0],
+    }
+
+
 def reset_peak(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime
 import os
 import platform
+import statistics
 from pathlib import Path
 
 import torch
@@ -306,11 +307,40 @@ def format_report(data: dict) -> str:
             "",
         ]
     out += _neural_tables(res)
+    out += _in_turns_table(data.get("in_turns") or [])
     if data.get("sweep"):
         from dcm_torchrl.benchmark.sweep import sweep_table
 
         out += sweep_table(data["sweep"])
     return "\n".join(out)
+
+
+def _in_turns_table(rows: list[dict]) -> list[str]:
+    """``--in-turns``: each level's throughput ratio to (c), median and range over rounds."""
+    if not rows:
+        return []
+    levels = [lv for lv in TRAIN_LEVELS if any(lv in r["vs_careful"] for r in rows)]
+    table = []
+    for r in rows:
+        careful = statistics.median(r["agent_steps_per_s"]["careful"])
+        cells = [str(r["B"]), str(r["n"]), fmt_rate(careful)]
+        for lv in levels:
+            x = r["vs_careful"].get(lv)
+            cells.append(
+                f"{fmt_ratio(statistics.median(x))} ({min(x):.2f}-{max(x):.2f})" if x else "-"
+            )
+        table.append(cells)
+    rounds = len(rows[0]["agent_steps_per_s"]["careful"])
+    return [
+        "### Against the careful reference (c), timed in turns (moving target)",
+        "",
+        f"{rounds} rounds; each round times (c) and every level once, so that a ratio compares "
+        "steps under the same load. Median ratio (> 1: the package is faster) and, in "
+        "brackets, its range over the rounds; (c) is its median throughput.",
+        "",
+        _table(["B", "n", "careful agent-steps/s", *levels], table, "rrr" + "r" * len(levels)),
+        "",
+    ]
 
 
 #: The columns of the neural step's table.

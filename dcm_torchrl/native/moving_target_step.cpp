@@ -67,7 +67,7 @@ struct Step {
   const int64_t* next_position;  // [2 C K, 2] grid.MoveLookup
   const int64_t* next_cell;      // [2 C K]
   const float* move_reward;      // [2 C K]
-  const int64_t* obs_table;      // [C * C] observation of (target cell, robot cell)
+  int64_t absolute;              // the observation: 0 relative, 1 absolute
   float grab_reward;
   int64_t target_moves;
   // random streams: keys [B], salts of (counter, stream) made on the host
@@ -136,6 +136,15 @@ static inline void add_update_stats(const Step& s, int64_t k, float share, float
   s.dq[2 * s.dq_stride + k] += share;
 }
 
+// MovingTargetEnv._observe of a searching robot at (row, col) = robot and the target at target:
+// relative, the offset (d_row + G - 1) (2G - 1) + d_col + G - 1; absolute, own cell * G^2 +
+// the target's cell (tests/test_native.py holds both to the env's own).
+static inline int64_t observe(const Step& s, const int64_t* target, const int64_t* robot) {
+  const int64_t G = s.G;
+  if (s.absolute) return (robot[0] * G + robot[1]) * (G * G) + target[0] * G + target[1];
+  return (target[0] - robot[0]) * (2 * G - 1) + (target[1] - robot[1]) + (G - 1) * (2 * G);
+}
+
 // One environment's step; N > 0: the team size known at compile time (its loops unrolled).
 template <int64_t N>
 static void step_env(const Step& s, int64_t b, float* counts) {
@@ -192,12 +201,11 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   const int64_t steps = s.step_count[b] + 1;
   s.step_count[b] = steps;
   const bool truncated = steps >= s.max_steps && !terminated;
-  const int64_t new_target_cell = tgt[0] * G + tgt[1];
 
   // 4. the TD error of every robot: y_i = R_i + gamma (1 - term) sum_j f(i, j) V_j(s'_j).
   int64_t next_ob[64];
   for (int64_t i = 0; i < n; ++i) {
-    next_ob[i] = hold[i] ? s.holding_state : s.obs_table[new_target_cell * C + cell[i]];
+    next_ob[i] = hold[i] ? s.holding_state : observe(s, tgt, pos + 2 * i);
     const int64_t row = run_row + i * s.S + next_ob[i];
     value[i] = s.vmax ? s.vmax[row] : row_max(s.q + row * A, A);
   }
@@ -271,7 +279,7 @@ static void step_env(const Step& s, int64_t b, float* counts) {
       pos[2 * i] = r / G;
       pos[2 * i + 1] = r % G;
       hold[i] = false;
-      next_ob[i] = s.obs_table[t * C + r];
+      next_ob[i] = observe(s, tgt, pos + 2 * i);
     }
     s.step_count[b] = 0;
   }
@@ -297,12 +305,24 @@ static void for_each_env(const Step& s) {
 // takes them. A robot's entries are its own block of the table, hit only by its own samples
 // (k = b n + i), so the threads split the robots: each walks the environments in order for
 // its robots, and no two threads touch one entry (or one cache line of the table).
-static inline float share_of(const Step& s, int64_t k) {  // weight / clamp_min(count, 1)
+static inline float entry_count(const Step& s, int64_t e) {  // clamp_min(count, 1)
   float count = 0.0f;
-  for (int64_t slot = 0; slot < s.count_slots; ++slot)
-    count += s.counts[slot * table_entries(s) + s.index[k]];
-  if (count < 1.0f) count = 1.0f;
-  return (s.weight[k] ? 1.0f : 0.0f) / count;
+  for (int64_t slot = 0; slot < s.count_slots; ++slot) count += s.counts[slot * table_entries(s) + e];
+  return count < 1.0f ? 1.0f : count;
+}
+
+// A small table (the scratch of every slot is less work than the samples): each entry's
+// 1 / count once, into slot 0, instead of a division per sample.
+static inline bool small_table(const Step& s) {
+  return table_entries(s) * s.count_slots <= 8 * s.B * s.n;
+}
+
+// weight / clamp_min(count, 1): with a small table, 1 / count (slot 0, see above) or 0 / count,
+// which is 0: the same numbers as the division.
+static inline float share_of(const Step& s, int64_t k, bool small) {
+  const int64_t e = s.index[k];
+  if (small) return s.weight[k] ? s.counts[e] : 0.0f;
+  return (s.weight[k] ? 1.0f : 0.0f) / entry_count(s, e);
 }
 
 // The robots [first, last) of this thread, when the threads split the robots.
@@ -310,15 +330,19 @@ static inline float share_of(const Step& s, int64_t k) {  // weight / clamp_min(
   const int64_t threads = omp_get_num_threads(), thread = omp_get_thread_num();     \
   const int64_t first = s.n * thread / threads, last = s.n * (thread + 1) / threads
 
-static void scatter_mean(const Step& s) {
+static void scatter_mean(const Step& s, bool small) {
   const int64_t n = s.n;
 #pragma omp parallel
   {
+    if (small) {
+#pragma omp for schedule(static)
+      for (int64_t e = 0; e < table_entries(s); ++e) s.counts[e] = 1.0f / entry_count(s, e);
+    }  // (the loop's barrier: every 1 / count is written before any is read)
     FOR_THIS_THREADS_ROBOTS(first, last);
     for (int64_t b = 0; b < s.B; ++b)
       for (int64_t i = first; i < last; ++i) {
         const int64_t k = b * n + i;
-        s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k);
+        s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k, small);
       }
   }
 }
@@ -340,18 +364,19 @@ void dcm_native_moving_target_step(const Step* step) {
     default: for_each_env<0>(s);
   }
   if (s.E == 1) return;  // each run's one env updated its own entries in place
-  scatter_mean(s);
+  const bool small = small_table(s);
+  scatter_mean(s, small);
   const int64_t N = s.B * s.n, entries = table_entries(s);
 #pragma omp parallel
   {
 #pragma omp for schedule(static)
     for (int64_t k = 0; k < N; ++k) {
       const float old = s.q_before ? s.q_before[s.index[k]] : s.q_old[k];
-      add_update_stats(s, k, share_of(s, k), s.q[s.index[k]] - old);
+      add_update_stats(s, k, share_of(s, k, small), s.q[s.index[k]] - old);
     }
     // The scratch back to zero: all of it when that is less work than the samples' entries,
     // else those entries, each thread its robots'.
-    if (entries * s.count_slots <= 8 * N) {
+    if (small) {
 #pragma omp for schedule(static)
       for (int64_t e = 0; e < entries * s.count_slots; ++e) s.counts[e] = 0.0f;
     } else {

@@ -35,9 +35,6 @@ _I64, _F32, _U32 = ctypes.c_int64, ctypes.c_float, ctypes.c_uint32
 _P = ctypes.c_void_p
 _GOLDEN = 0x9E3779B9
 STATE_KEYS = ("position", "target", "waiting", "step_count")
-#: The largest grid side the native step takes: its observation table has ``(G^2)^2`` entries
-#: (8 MB at 32), where the torch step observes by arithmetic.
-MAX_GRID_SIZE = 32
 FLOAT32_MAX = torch.finfo(torch.float32).max
 WAITING_MODES = {"frozen": 0, "excluded": 1, "learn": 2}
 
@@ -53,7 +50,8 @@ class _Step(ctypes.Structure):
         *_fields(_I64, "B", "n", "A", "E", "S", "C", "G", "K"),
         *_fields(_I64, "target_choices", "max_steps", "holding_state"),
         *_fields(_P, "position", "target", "waiting", "step_count", "obs"),
-        *_fields(_P, "next_position", "next_cell", "move_reward", "obs_table"),
+        *_fields(_P, "next_position", "next_cell", "move_reward"),
+        *_fields(_I64, "absolute"),
         *_fields(_F32, "grab_reward"),
         *_fields(_I64, "target_moves"),
         *_fields(_P, "env_keys", "policy_keys"),
@@ -94,11 +92,6 @@ def unsupported(trainer) -> str | None:
     # Exact classes: a subclass may change a rule (a reward, the update) that the C++ restates.
     if type(env) is not MovingTargetEnv:
         return f"the native step is MovingTargetEnv's, not {type(env).__name__}'s (env={env.config.name})"
-    if env.grid_size > MAX_GRID_SIZE:
-        return (
-            f"the native step's observation table holds (grid_size^2)^2 cells, so grids up to "
-            f"{MAX_GRID_SIZE}, not env.grid_size={env.grid_size}"
-        )
     if env.encoding != "index":
         return f"the native step reads index observations, not env.encoding={env.encoding}"
     if env.device.type != "cpu":
@@ -182,19 +175,10 @@ class NativeStep:
         C, lookup = G * G, env.move_lookup
         loss, table = learner.loss, learner.q_table
         self.policy_rng = learner.policy.generator_for(B)
-        # The env's observation of every (target cell, robot cell), by its own _observe.
-        cells = torch.arange(C, device=env.device)
-        position = torch.stack((cells // G, cells % G), -1)  # [C, 2]
-        grid = {
-            "position": position.unsqueeze(0).expand(C, C, 2),  # [C targets, C robots, 2]
-            "target": position,
-            "waiting": torch.zeros(C, C, dtype=torch.bool, device=env.device),
-        }
         self._tables = {
             "next_position": lookup.next_position.contiguous(),
             "next_cell": lookup.next_cell.contiguous(),
             "move_reward": env.move_reward.to(torch.float32).contiguous(),
-            "obs_table": env._observe(grid).reshape(-1).contiguous(),  # [C * C]
         }
         empty = torch.empty
         slots = self.library.dcm_native_threads()  # one count scratch per thread
@@ -219,6 +203,7 @@ class NativeStep:
             env.holding_state,
         )
         s.grab_reward, s.target_moves = env.grab_reward, int(env.target_moves)
+        s.absolute = int(env.observation_mode == "absolute")
         s.mix_a, s.mix_b, s.mix_kind = float(form[0]), float(form[1]), _mix_kind(form)
         s.waiting_mode, s.waiting_reward = WAITING_MODES[loss.waiting], loss.waiting_reward
         s.gamma, s.alpha = loss.gamma, learner.update_rule.alpha
