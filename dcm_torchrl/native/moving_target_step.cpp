@@ -8,11 +8,13 @@
 // depends only on a table row (the policy's partial sums, max_a Q) is computed by torch on the
 // table's rows before the call and read here, so the exploration formula lives in one place.
 //
-// Layout of a step, B environments in parallel (OpenMP), then the table update in sample
-// order (that order is what makes each entry's float sum the one ATen's index_add_ makes):
-//   1. per environment: act (inverse CDF from the row's partial sums), move the robots, grab,
-//      move the target, TD error of every robot, episode metrics, then restart it if done;
-//   2. serially: count the samples of each entry, then add alpha * delta / count to it;
+// Layout of a step:
+//   1. per environment, the threads splitting B (OpenMP): act (inverse CDF from the row's
+//      partial sums), move the robots, grab, move the target, the TD error of every robot
+//      (counting each entry's samples), episode metrics, then restart it if done;
+//   2. the mean rule, the threads splitting the robots: add alpha * delta / count to each
+//      sample's entry, in sample order (the order that makes each entry's float sum the one
+//      ATen's index_add_ makes);
 //   3. per sample: dQ and its share into the metrics.
 //
 // Built at first use by dcm_torchrl/native/build.py with -ffp-contract=off (no fused
@@ -86,7 +88,7 @@ struct Step {
   float* counts;
   int64_t count_slots;
   float mix_a, mix_b;  // f = a I + b 11^T
-  int64_t mix_kind;    // 0: a x + b sum (tensor form), 1: x, 2: a x, 3: b sum, 4: a x + b sum
+  int64_t mix_kind;    // exchangeable_mix's branch: 1: x, 2: a x, 3: b sum, 4: a x + b sum
   int64_t waiting_mode;  // 0 frozen, 1 excluded, 2 learn
   float waiting_reward, gamma, alpha, scale;
   int64_t has_scale;
@@ -122,7 +124,8 @@ static inline float row_max(const float* x, int64_t A) {  // amax: NaN if any is
   return best;
 }
 
-static inline float row_sum(const float* x, int64_t n) {  // ATen's sum over 8 or fewer: in order
+// sum(-1) left to right: ATen's order for the robot counts step.py accepts (it checks).
+static inline float row_sum(const float* x, int64_t n) {
   float total = x[0];
   for (int64_t j = 1; j < n; ++j) total += x[j];
   return total;
