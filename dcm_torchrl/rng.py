@@ -80,6 +80,14 @@ def env_keys(
     return mix32(mix32(run.unsqueeze(-1) + index * _GOLDEN)).reshape(-1)  # [R * per_run]
 
 
+def stream_salt(counter, stream: int):
+    """The 32-bit salt of ``(counter, stream)`` that every key of a draw is xored with: a Python
+    int for an int counter (eager code, the native step), a 0-dim tensor for the clock tensor
+    (inside a graph)."""
+    mix = mix32 if isinstance(counter, torch.Tensor) else mix32_int
+    return mix(mix(counter & MASK32) + (counter >> 32) + stream * _GOLDEN)
+
+
 class CounterRNG:
     """Counter-based random streams for ``K`` keys (environments), as plain tensors.
 
@@ -122,8 +130,7 @@ class CounterRNG:
         (halving the integer ops per draw, which dominate the cost of a draw in eager mode).
         """
         c = self.clock.value() if counter is None else int(counter)
-        mix = mix32 if isinstance(c, torch.Tensor) else mix32_int  # in a graph: the clock tensor
-        salt = mix(mix(c & MASK32) + (c >> 32) + stream * _GOLDEN)
+        salt = stream_salt(c, stream)
         keys = self.keys if rows is None else self.keys.index_select(0, rows)
         return (keys ^ salt).unsqueeze(-1)  # [K, 1]
 

@@ -14,7 +14,7 @@ import warnings
 import pytest
 import torch
 from helpers import config
-from test_checkpoints import SHORT, assert_same_run, signal_at
+from test_checkpoints import SHORT, assert_same_run, curves, signal_at
 
 from dcm_torchrl.native import build
 from dcm_torchrl.signals import Interrupted
@@ -37,14 +37,6 @@ CASES = [
     # a target that never moves and short episodes: many restarts
     ["robots=2", "num_envs=50", "env.target_moves=false", "env.max_steps=15"],
 ]  # fmt: skip
-
-
-def curves(history: dict) -> dict:
-    return {
-        k: [None if v != v else v for v in values]
-        for k, values in history.items()
-        if "per_second" not in k
-    }
 
 
 def assert_same_training(native: Trainer, torch_step: Trainer) -> None:

@@ -15,11 +15,11 @@ comparison says whether it does.
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import torch
 
+from dcm_torchrl.benchmark.harness import level_trainer
 from dcm_torchrl.trainer import Trainer
 
 
@@ -102,10 +102,9 @@ def measure_drift(cfg, steps: int, check_every: int = 100, against: str = "compi
     ``native=true`` (``against``); the first step (a compile) is timed apart."""
     if against not in AGAINST:
         raise ValueError(f"against={against!r}: one of {', '.join(AGAINST)}")
-    eager = Trainer(dataclasses.replace(cfg, compile=False, native=False))
-    changed = {"compile": True} if against == "compiled" else {"native": True}
-    other = Trainer(dataclasses.replace(cfg, **changed))
-    if other.step_impl != against:
+    eager = level_trainer(cfg, "train")
+    other = level_trainer(cfg, against)
+    if other is None:
         raise ValueError(f"{against} does not apply to this configuration (it warned why)")
     start = time.perf_counter()
     other.train_step()  # the compile, if any

@@ -89,6 +89,28 @@ def measure(
     return {"iters": iters, "times_s": times, "per_iter_s": statistics.median(times) / iters}
 
 
+#: The configuration of each level that does ``train``'s work (:data:`TRAIN_LEVELS`).
+LEVEL_CONFIG = {
+    "train": {"compile": False, "native": False},
+    COMPILED: {"compile": True, "native": False},
+    NATIVE: {"compile": False, "native": True},
+}
+
+
+def other_train_levels(args) -> list[str]:
+    """The levels besides ``train`` that ``args`` asks for (``--compile``, ``--native``)."""
+    asked = {COMPILED: args.compile, NATIVE: getattr(args, "native", False)}
+    return [level for level, on in asked.items() if on]
+
+
+def level_trainer(cfg: TrainConfig, level: str) -> Trainer | None:
+    """A Trainer of ``cfg`` on ``level``'s step, or None where that step does not apply (the
+    native step warns why and the Trainer would train on the torch step)."""
+    trainer = Trainer(dataclasses.replace(cfg, **LEVEL_CONFIG[level]))
+    impl = {"train": "eager"}.get(level, level)
+    return trainer if trainer.step_impl == impl else None
+
+
 def measure_in_turns(
     steps: dict[str, Callable[[int], object]], *, seconds: float, rounds: int, device
 ) -> dict[str, list[float]]:
@@ -123,16 +145,11 @@ def bench_in_turns(B: int, n: int, args, device) -> dict:
     cfg = train_config("moving_target", B, n, device)
     ref = CarefulMovingTarget(B, n, device=device, seed=0)
     steps: dict[str, Callable[[int], object]] = {"careful": lambda i: ref.train_step()}
-    trainers = {"train": Trainer(cfg)}
-    if args.compile:
-        trainers[COMPILED] = Trainer(dataclasses.replace(cfg, compile=True))
-        trainers[COMPILED].train_step()  # compiles (not timed)
-    if getattr(args, "native", False):
-        native = Trainer(dataclasses.replace(cfg, native=True))
-        if native.step_impl == "native":
-            trainers[NATIVE] = native
-    for level, trainer in trainers.items():
-        steps[level] = lambda i, t=trainer: t.train_step()
+    for level in ("train", *other_train_levels(args)):
+        trainer = level_trainer(cfg, level)
+        if trainer is not None:
+            trainer.train_step()  # compiles, if it does (not timed)
+            steps[level] = lambda i, t=trainer: t.train_step()
     times = measure_in_turns(steps, seconds=args.seconds, rounds=args.repeats, device=device)
     careful = times["careful"]
     return {
@@ -241,18 +258,17 @@ def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> 
     for level, step in zip(LEVELS, (env_only, with_action, train), strict=True):
         m = measure(step, **timing)
         record(results, impl, env_name, level, B, n, m, peak_memory_mb(device))
-    if args.compile:
-        del trainer, env, learner
+    others = other_train_levels(args)
+    if others:
+        del trainer, env, learner  # the memory of the level measured next is its own
+    for level in others:
         reset_peak(device)
-        compiled = Trainer(dataclasses.replace(cfg, compile=True))
-        compiled.train_step()  # compiles (not timed)
-        m = measure(lambda i: compiled.train_step(), **timing)
-        record(results, impl, env_name, COMPILED, B, n, m, peak_memory_mb(device))
-    if getattr(args, "native", False):
-        native = Trainer(dataclasses.replace(cfg, native=True))
-        if native.step_impl == "native":  # else it warned why (another env, a GPU)
-            m = measure(lambda i: native.train_step(), **timing)
-            record(results, impl, env_name, NATIVE, B, n, m, peak_memory_mb(device))
+        other = level_trainer(cfg, level)
+        if other is None:  # it warned why (another env, a GPU)
+            continue
+        other.train_step()  # compiles, if it does (not timed)
+        m = measure(lambda i, t=other: t.train_step(), **timing)
+        record(results, impl, env_name, level, B, n, m, peak_memory_mb(device))
 
 
 def bench_torchrl(env_name, B, n, args, device, results) -> None:

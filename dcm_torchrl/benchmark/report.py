@@ -97,7 +97,7 @@ def format_report(data: dict) -> str:
         )
     out.append("")
     pkg = [r for r in res if r["impl"] == "package" and r["level"] == "train"]
-    levels = LEVELS + tuple(lv for lv in (COMPILED, NATIVE) if any(r["level"] == lv for r in res))
+    levels = LEVELS + tuple(lv for lv in TRAIN_LEVELS[1:] if any(r["level"] == lv for r in res))
 
     rows = []
     for r in pkg:

@@ -38,11 +38,12 @@ class NativeUnavailable(RuntimeError):
 def compiler() -> str:
     """The C++ compiler: ``$CXX``, else the first of :data:`COMPILERS` on the PATH."""
     chosen = os.environ.get("CXX") or next(filter(shutil.which, COMPILERS), None)
-    if not chosen or not shutil.which(chosen):
+    path = shutil.which(chosen) if chosen else None
+    if path is None:
         raise NativeUnavailable(
             f"no C++ compiler found (CXX={os.environ.get('CXX')!r}, none of {COMPILERS} on PATH)"
         )
-    return shutil.which(chosen)
+    return path
 
 
 def cache_dir() -> Path:

@@ -89,7 +89,7 @@ struct Step {
   int64_t count_slots;
   float mix_a, mix_b;  // f = a I + b 11^T
   int64_t mix_kind;    // exchangeable_mix's branch: 1: x, 2: a x, 3: b sum, 4: a x + b sum
-  int64_t waiting_mode;  // 0 frozen, 1 excluded, 2 learn
+  int64_t waiting_mode;  // objectives.common.WAITING_MODES: 0 frozen, 1 excluded, 2 learn
   float waiting_reward, gamma, alpha, scale;
   int64_t has_scale;
   // per-sample scratch [B n]
@@ -244,9 +244,9 @@ static void step_env(const Step& s, int64_t b, float* counts) {
     if (s.has_scale) d = d * s.scale;
     const float weight = update ? 1.0f : 0.0f;
     if (s.E == 1) {  // one env per run: no other sample hits this entry (the store of _step_unique)
-      const float change = (q_taken + (s.alpha * d) * weight) - q_taken;
-      s.q[entry] = q_taken + (s.alpha * d) * weight;
-      add_update_stats(s, sample, weight, change);
+      const float updated = q_taken + (s.alpha * d) * weight;
+      s.q[entry] = updated;
+      add_update_stats(s, sample, weight, updated - q_taken);
       continue;
     }
     counts[entry] += weight;

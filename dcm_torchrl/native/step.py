@@ -22,21 +22,20 @@ import functools
 
 import torch
 
-from dcm_torchrl.envs import MovingTargetEnv
+from dcm_torchrl.envs import MovingTargetEnv, grid
 from dcm_torchrl.learners import TabularLearner
 from dcm_torchrl.modules.exploration import BoltzmannPolicy
 from dcm_torchrl.native.build import NativeUnavailable, load
 from dcm_torchrl.objectives import DCMLoss, TabularQUpdate
+from dcm_torchrl.objectives.common import WAITING_MODES
 from dcm_torchrl.objectives.correlation import StaticCorrelation
 from dcm_torchrl.ops import take_rows
-from dcm_torchrl.rng import MASK32, CounterRNG, mix32_int
+from dcm_torchrl.rng import stream_salt
 
 _I64, _F32, _U32 = ctypes.c_int64, ctypes.c_float, ctypes.c_uint32
 _P = ctypes.c_void_p
-_GOLDEN = 0x9E3779B9
 STATE_KEYS = ("position", "target", "waiting", "step_count")
 FLOAT32_MAX = torch.finfo(torch.float32).max
-WAITING_MODES = {"frozen": 0, "excluded": 1, "learn": 2}
 
 
 def _fields(kind, *names: str) -> list[tuple[str, type]]:
@@ -68,12 +67,6 @@ class _Step(ctypes.Structure):
         *_fields(_P, "ret", "length", "episode_sums", "dq"),
         *_fields(_I64, "dq_stride"),
     ]
-
-
-def salt(rng: CounterRNG, stream: int, counter: int) -> int:
-    """The 32-bit salt of ``(counter, stream)`` that :meth:`CounterRNG._base` xors into every
-    key (the same formula, on the host)."""
-    return mix32_int(mix32_int(counter & MASK32) + (counter >> 32) + stream * _GOLDEN)
 
 
 def _mix_kind(form: tuple[float, float]) -> int:
@@ -174,7 +167,6 @@ class NativeStep:
         B, n, G = env.num_envs, env.n_robots, env.grid_size
         C, lookup = G * G, env.move_lookup
         loss, table = learner.loss, learner.q_table
-        self.policy_rng = learner.policy.generator_for(B)
         self._tables = {
             "next_position": lookup.next_position.contiguous(),
             "next_cell": lookup.next_cell.contiguous(),
@@ -197,15 +189,17 @@ class NativeStep:
         s = self._struct = _Step()
         s.B, s.n, s.A, s.E, s.S = B, n, table.n_actions, B // table.n_runs, table.n_states
         s.C, s.G, s.K, s.count_slots = C, G, lookup.n_moves, slots
+        # the target's move: one of grid.N_MOVES + 1 (stay included), as MovingTargetEnv draws
         s.target_choices, s.max_steps, s.holding_state = (
-            lookup.n_moves,
+            grid.N_MOVES + 1,
             env.max_steps,
             env.holding_state,
         )
         s.grab_reward, s.target_moves = env.grab_reward, int(env.target_moves)
         s.absolute = int(env.observation_mode == "absolute")
         s.mix_a, s.mix_b, s.mix_kind = float(form[0]), float(form[1]), _mix_kind(form)
-        s.waiting_mode, s.waiting_reward = WAITING_MODES[loss.waiting], loss.waiting_reward
+        s.waiting_mode = WAITING_MODES.index(loss.waiting)  # the C++'s 0, 1, 2
+        s.waiting_reward = loss.waiting_reward
         s.gamma, s.alpha = loss.gamma, learner.update_rule.alpha
         for name, tensor in (*self._tables.items(), *self._scratch.items()):
             setattr(s, name, tensor.data_ptr())
@@ -236,7 +230,7 @@ class NativeStep:
         env, learner, metrics, s = self.env, self.learner, self.metrics, self._struct
         state = self._own_state()
         # The policy's keys for this batch (an act on another batch size re-sizes them).
-        self.policy_rng = learner.policy.generator_for(env.num_envs)
+        policy_rng = learner.policy.generator_for(env.num_envs)
         if env.rng.keys.numel() != env.num_envs:
             raise RuntimeError(f"the env has {env.rng.keys.numel()} keys for {env.num_envs} envs")
         # What depends only on a row, once per table row when the batch has more samples than
@@ -250,10 +244,10 @@ class NativeStep:
         s.cum_per_sample = int(not per_row)
         scale = learner.update_rule._scale
         s.has_scale, s.scale = (0, 1.0) if scale is None else (1, scale.host)
-        env_clock, policy_clock = env.rng.counter, self.policy_rng.counter
-        s.move_salt = salt(env.rng, env.STREAM_TARGET_MOVE, env_clock)
-        s.spawn_salt = salt(env.rng, env.STREAM_SPAWN, env_clock + 1)  # restarts: after advance
-        s.policy_salt = salt(self.policy_rng, 0, policy_clock)
+        env_clock, policy_clock = env.rng.counter, policy_rng.counter
+        s.move_salt = stream_salt(env_clock, env.STREAM_TARGET_MOVE)
+        s.spawn_salt = stream_salt(env_clock + 1, env.STREAM_SPAWN)  # restarts: after advance
+        s.policy_salt = stream_salt(policy_clock, 0)
         for name, tensor in (
             ("position", state["position"]),
             ("target", state["target"]),
@@ -261,7 +255,7 @@ class NativeStep:
             ("step_count", state["step_count"]),
             ("obs", env._obs),
             ("env_keys", env.rng.keys),
-            ("policy_keys", self.policy_rng.keys),
+            ("policy_keys", policy_rng.keys),
             ("q", learner.q_table.table),
             ("cum", cum),
             ("ret", metrics._return),
@@ -277,4 +271,4 @@ class NativeStep:
         s.dq_stride = metrics._dq[0].numel()
         self.library.dcm_native_moving_target_step(ctypes.byref(s))
         env.rng.advance()
-        self.policy_rng.advance()
+        policy_rng.advance()
