@@ -7,10 +7,13 @@ its run's seed and its index within the run, never from its position in the batc
 hashes ``(key, counter, stream, element)`` with a small integer mix. The state is just tensors and
 ints (keys, a counter), which makes it trivial to checkpoint and to move between devices.
 
-The mix is ``lowbias32`` (Chris Wellons' hash prospector; bias ~0.17), done in int64 tensors and
-masked to 32 bits after every multiply, so that wrap-around keeps the low 32 bits exact on every
-device and backend. Uniform floats take the top 24 bits; integers in ``[0, k)`` use
-``(u * k) >> 32`` (Lemire's multiply-shift, bias < k / 2**32).
+The mix is ``lowbias32`` (Chris Wellons' hash prospector; bias ~0.17). A draw computes it in
+int32 tensors (:func:`mix32_bits`), whose multiplies wrap modulo ``2**32`` as the unsigned hash
+needs, with the right shifts masked to make them logical: the same 32 bits as the int64 version
+(:func:`mix32`, masked to 32 bits after every multiply), in 4-byte lanes, and with shifts a CPU
+vectorises (AVX2 has no 64-bit arithmetic shift; the int64 shifts were a quarter of acting).
+Uniform floats take the top 24 bits; integers in ``[0, k)`` use ``(u * k) >> 32`` (Lemire's
+multiply-shift, bias < k / 2**32).
 """
 
 from __future__ import annotations
@@ -37,6 +40,31 @@ def mix32(x: torch.Tensor) -> torch.Tensor:
     x ^= x >> 15
     x.mul_(_M2).bitwise_and_(MASK32)
     x ^= x >> 16
+    return x
+
+
+def _signed32(x: int) -> int:
+    """The int32 with the bits of ``x``'s low 32 bits."""
+    x &= MASK32
+    return x - (1 << 32) if x >> 31 else x
+
+
+_M1_I32, _M2_I32, _GOLDEN_I32 = _signed32(_M1), _signed32(_M2), _signed32(_GOLDEN)
+
+
+def mix32_bits(x: torch.Tensor) -> torch.Tensor:
+    """:func:`mix32` on int32 tensors: ``x`` and the result hold 32-bit patterns (an int32 read
+    as unsigned), ``mix32_bits(x) == mix32(x & MASK32)`` bit for bit.
+
+    int32 multiplies and adds wrap modulo ``2**32`` on every backend torch has (the tests check
+    this one against :func:`mix32`); ``>>`` is arithmetic on a signed type, so each shift is
+    masked to the bits a logical shift keeps. In place on its own copy, as :func:`mix32`.
+    """
+    x = x ^ ((x >> 16) & 0xFFFF)
+    x.mul_(_M1_I32)
+    x ^= (x >> 15) & 0x1FFFF
+    x.mul_(_M2_I32)
+    x ^= (x >> 16) & 0xFFFF
     return x
 
 
@@ -123,7 +151,8 @@ class CounterRNG:
         self.clock.advance(steps)
 
     def _base(self, stream: int, counter: int | None, rows=None) -> torch.Tensor:
-        """Per-key offset of (key, counter, stream), ``[K, 1]`` (``[len(rows), 1]``: those keys).
+        """Per-key offset of (key, counter, stream), ``[K, 1]`` int32 (``[len(rows), 1]``:
+        those keys), the 32 bits of ``key ^ salt``.
 
         Keys are already mixed and, in eager code, the salt is mixed on the host, so one xor
         suffices here; the single mix per element in :meth:`bits` then decorrelates everything
@@ -132,7 +161,21 @@ class CounterRNG:
         c = self.clock.value() if counter is None else int(counter)
         salt = stream_salt(c, stream)
         keys = self.keys if rows is None else self.keys.index_select(0, rows)
-        return (keys ^ salt).unsqueeze(-1)  # [K, 1]
+        base = keys ^ salt  # [K] in [0, 2**32)
+        return (base - ((base >> 31) << 32)).to(torch.int32).unsqueeze(-1)  # [K, 1] its bits
+
+    def bits32(
+        self, shape, stream: int = 0, counter: int | None = None, rows=None
+    ) -> torch.Tensor:
+        """The draws of :meth:`bits` as int32 bit patterns ``[K, *shape]`` (``bits`` is
+        ``bits32(...).long() & MASK32``): what :meth:`uniform` reads, with no int64 pass."""
+        shape = tuple(shape)
+        size = 1
+        for s in shape:
+            size *= s
+        element = torch.arange(size, dtype=torch.int32, device=self.device)
+        element.mul_(_GOLDEN_I32)  # [E] index * golden, modulo 2**32
+        return mix32_bits(self._base(stream, counter, rows) + element).view(-1, *shape)
 
     def bits(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``.
@@ -142,17 +185,12 @@ class CounterRNG:
         which other keys draw with it): what a partial reset draws for the few environments
         that restart.
         """
-        shape = tuple(shape)
-        size = 1
-        for s in shape:
-            size *= s
-        element = torch.arange(size, dtype=torch.int64, device=self.device) * _GOLDEN  # [E]
-        return mix32(self._base(stream, counter, rows) + element).view(-1, *shape)  # [K, *shape]
+        return self.bits32(shape, stream, counter, rows).long() & MASK32  # [K, *shape]
 
     def uniform(self, shape, stream: int = 0, counter: int | None = None, rows=None):
         """Floats in the open interval ``(0, 1)``, ``[K, *shape]`` float32."""
-        top = (self.bits(shape, stream, counter, rows) >> 8).to(torch.float32)  # 24 bits
-        return (top + 0.5) * (1.0 / (1 << 24))
+        top = ((self.bits32(shape, stream, counter, rows) >> 8) & 0xFFFFFF).float()  # 24 bits
+        return top.add_(0.5).mul_(1.0 / (1 << 24))
 
     def randint(self, high, shape, stream: int = 0, counter: int | None = None, rows=None):
         """Integers in ``[0, high)``, ``[K, *shape]`` int64 (``high``: int or broadcastable)."""

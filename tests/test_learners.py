@@ -375,11 +375,55 @@ def _train_with_the_example(tmp_path, train_py, examples, dueling_network, Neura
         dueling_network.DuelingQConfig(hidden=0)
 
 
+def _stack_computes_as_alone(stack, alone, rows: int, n: int, features: int) -> bool:
+    """Whether this machine's BLAS gives a network in the ``RunStack`` (``torch.vmap``: batched
+    matrix products) the bits of the network alone (plain ones), forward and backward, on a
+    batch of ``rows`` samples. MKL picks its kernels by CPU model: on some the weight gradient
+    of a batched product is summed in another order than the product alone (measured: an AMD
+    EPYC with AVX2 at ``[64 x 4] x [64 x 64]``, while another AMD EPYC agreed)."""
+    import copy
+
+    stack, alone = copy.deepcopy(stack), copy.deepcopy(alone)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(stack.n_runs, rows, n, features, generator=gen)  # [R, rows, n, F]
+    out = stack(x)  # [R, rows, n, A]
+    weight = torch.randn(out.shape, generator=gen)
+    (out * weight).sum().backward()
+    for r in range(stack.n_runs):
+        net = copy.deepcopy(alone)
+        with torch.no_grad():
+            for name, value in stack.run_state_dict(r).items():
+                net.get_parameter(name).copy_(value)
+        mine = net(x[r])
+        (mine * weight[r]).sum().backward()
+        grads = stack.params.grad[r].flatten_keys(".")
+        if not torch.equal(mine, out[r].detach()) or any(
+            not torch.equal(p.grad, grads[name]) for name, p in net.named_parameters()
+        ):
+            return False
+    return True
+
+
+def _close_numbers(a, b) -> bool:
+    """Equal structure, ints and strings; floats equal to float32 rounding (NaN equals NaN)."""
+    import math
+
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close_numbers(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_close_numbers(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=1e-4, abs_tol=1e-6)
+    return a == b
+
+
 @pytest.mark.parametrize("extra", [[], ["env=box_pushing", "algo=vdn", "algo.beta=null"]])
 def test_a_network_run_inside_a_batch_of_runs_is_the_run_alone(extra):
     """``runs=3`` trains three networks in one process (a RunStack, one buffer row per step
-    holding the three runs, per-run replay streams); each is bit for bit the run trained alone:
-    weights, training curves and greedy evaluations."""
+    holding the three runs, per-run replay streams); each is the run trained alone: weights,
+    training curves and greedy evaluations, bit for bit where this machine's batched matrix
+    products compute as the products alone (:func:`_stack_computes_as_alone`), and to float32
+    rounding (every discrete outcome equal) where they do not."""
     from dcm_torchrl.trainer import Trainer
 
     common = [
@@ -395,18 +439,25 @@ def test_a_network_run_inside_a_batch_of_runs_is_the_run_alone(extra):
         *extra,
     ]
     batched = Trainer(config(*common, "runs=3", "seed=5"))
+    alones = [Trainer(config(*common, f"seed={5 + r}")) for r in range(3)]
+    exact = _stack_computes_as_alone(
+        batched.learner.q_network, alones[0].learner.q_network, 32, 2, alones[0].env.n_features
+    )
     batched.train()
-    for r in range(3):
-        alone = Trainer(config(*common, f"seed={5 + r}"))
+    for r, alone in enumerate(alones):
         summary = alone.train()
         a, b = alone.learner.run_state()["q_network"], batched.learner.run_state(r)["q_network"]
-        assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a), r
+        assert set(a) == set(b), r
+        if exact:
+            assert all(torch.equal(a[k], b[k]) for k in a), r
+        else:
+            assert all(torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6) for k in a), r
         for key in ("history", "eval_history", "final"):  # NaN-safe, timings left out
             mine, theirs = (
-                json.dumps({k: v for k, v in s[key].items() if "per_second" not in k})
+                json.loads(json.dumps({k: v for k, v in s[key].items() if "per_second" not in k}))
                 for s in (summary, batched.summaries[r])
             )
-            assert mine == theirs, (r, key)
+            assert mine == theirs if exact else _close_numbers(mine, theirs), (r, key)
 
 
 def test_replay_samples_have_the_loss_keys_and_one_row_per_run():

@@ -9,7 +9,7 @@ import torch
 from helpers import config
 
 from dcm_torchrl.envs import BoxPushingEnv, MovingTargetEnv
-from dcm_torchrl.rng import CounterRNG, env_keys, mix32
+from dcm_torchrl.rng import MASK32, CounterRNG, env_keys, mix32, mix32_bits, stream_salt
 from dcm_torchrl.trainer import Trainer
 
 
@@ -24,6 +24,36 @@ def test_mix32_matches_a_python_reference():
 
     xs = [0, 1, 2, 12345, 2**31 - 1, 2**31, 2**32 - 1]
     assert mix32(torch.tensor(xs)).tolist() == [lowbias32(x) for x in xs]
+
+
+def test_the_int32_mix_has_the_bits_of_the_int64_one():
+    """Draws hash in int32 lanes (wrapping multiplies, masked shifts): every 32-bit pattern
+    mixes to the bits of the unsigned hash."""
+    gen = torch.Generator().manual_seed(0)
+    xs = torch.cat(
+        (
+            torch.tensor([0, 1, -1, 2**31 - 1, -(2**31), 0x7FEB352D, -0x7B935975]),
+            torch.randint(-(2**31), 2**31, (100_000,), generator=gen),
+        )
+    )  # int64 holding int32 values
+    mixed = mix32_bits(xs.to(torch.int32))
+    assert mixed.dtype == torch.int32
+    assert torch.equal(mixed.long() & MASK32, mix32(xs & MASK32))
+
+
+def test_draws_are_the_documented_formula():
+    """``bits`` is ``mix32((key ^ salt) + element * golden)`` in 32 bits, ``uniform`` its top
+    24 bits plus a half over 2**24: the int64 formula written out, which the int32 lanes of
+    :class:`CounterRNG` must reproduce bit for bit."""
+    rng = CounterRNG(env_keys([0, 5], per_run=300))
+    rng.advance(2**32 + 17)  # a clock past 32 bits
+    salt = stream_salt(rng.counter, 3)
+    element = torch.arange(6, dtype=torch.int64) * 0x9E3779B9  # [E]
+    expected = mix32((rng.keys ^ salt).unsqueeze(-1) + element).view(600, 2, 3)
+    assert torch.equal(rng.bits((2, 3), 3), expected)
+    top = (expected >> 8).to(torch.float32)
+    assert torch.equal(rng.uniform((2, 3), 3), (top + 0.5) * (1.0 / (1 << 24)))
+    assert torch.equal(rng.randint(7, (2, 3), 3), (expected * 7) >> 32)
 
 
 def test_uniform_bits_and_integers():

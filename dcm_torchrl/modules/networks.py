@@ -76,8 +76,10 @@ class RunStack(nn.Module):
     dimension ``R``, one ``TensorDictParams``) and one ``torch.vmap`` evaluates them all, the
     mechanism TorchRL's own ``MultiAgentMLP`` uses for per-agent parameters. Run ``r`` computes
     with exactly its own parameters, so a gradient of the sum of the runs' losses is each run's
-    own gradient and an element-wise optimiser (Adam) keeps the runs apart; for
-    :class:`RobotMLP` a run in the stack gives the same bits as the network alone (tested).
+    own gradient and an element-wise optimiser (Adam) keeps the runs apart. For
+    :class:`RobotMLP` a run in the stack gives the bits of the network alone where the BLAS
+    computes a batched matrix product as each product alone, and agrees to float32 rounding
+    where it does not (MKL picks kernels by CPU model; tested both ways).
 
     Args:
         networks: the ``R`` networks, of one architecture (e.g. each built under its run's seed).
