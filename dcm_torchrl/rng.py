@@ -164,9 +164,7 @@ class CounterRNG:
         base = keys ^ salt  # [K] in [0, 2**32)
         return (base - ((base >> 31) << 32)).to(torch.int32).unsqueeze(-1)  # [K, 1] its bits
 
-    def bits32(
-        self, shape, stream: int = 0, counter: int | None = None, rows=None
-    ) -> torch.Tensor:
+    def bits32(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """The draws of :meth:`bits` as int32 bit patterns ``[K, *shape]`` (``bits`` is
         ``bits32(...).long() & MASK32``): what :meth:`uniform` reads, with no int64 pass."""
         shape = tuple(shape)
