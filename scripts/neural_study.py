@@ -64,8 +64,11 @@ def make_jobs(quick: bool, seeds: int, steps: int, box_steps: int, long_steps: i
 
     def job(experiment: str, length: int, *overrides: str) -> Job:
         """``length`` joint steps, evaluated greedily five times (1000 steps each)."""
-        # quick: short evaluations, the pipeline is tested, not the numbers
+        # quick: short evaluations and episodes (an evaluation plays the episodes it started to
+        # their end), the pipeline is tested, not the numbers
         evaluation = (f"eval_interval={max(length // 5, 1)}", f"eval_steps={50 if quick else 1000}")
+        if quick:
+            evaluation += ("env.max_steps=50",)
         return Job(experiment, (*overrides, f"total_steps={length}", *common, *evaluation))
 
     # The moving target with the paper's alpha, gamma and T (preset=paper: the DCM default now

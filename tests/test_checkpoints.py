@@ -23,8 +23,10 @@ from dcm_torchrl.checkpoint import CheckpointError
 from dcm_torchrl.signals import Diverged, Interrupted, WritesFailed
 from dcm_torchrl.trainer import Trainer
 
+# env.max_steps=30: episodes end (and restart) across the stop, and an evaluation, which plays
+# the episodes it started to their end, stays short.
 SHORT = ("total_steps=120", "log_interval=15", "eval_interval=40", "eval_steps=30",
-         "checkpoint_interval=50", "eval_envs=4", "num_envs=4")  # fmt: skip
+         "checkpoint_interval=50", "eval_envs=4", "num_envs=4", "env.max_steps=30")  # fmt: skip
 
 
 def signal_at(trainer: Trainer, step: int, signum=signal.SIGINT) -> Trainer:

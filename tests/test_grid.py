@@ -27,6 +27,7 @@ SHORT = [
     "eval_interval=60",
     "eval_steps=20",
     "eval_envs=4",
+    "env.max_steps=30",  # an evaluation plays the episodes it started to their end: short ones
     "progress=false",
 ]
 
@@ -169,7 +170,7 @@ def test_train_py_lays_each_point_out_as_its_own_job(tmp_path):
     root = Path("runs/moving_target/robots_3/dcm")
     variants = sorted(p.name for p in (tmp_path / "grid" / root).iterdir())
     assert variants == [
-        f"algo.alpha={a},algo.gamma=0.8,eval_envs=4,eval_interval=60,eval_steps=20,"
+        f"algo.alpha={a},algo.gamma=0.8,env.max_steps=30,eval_envs=4,eval_interval=60,eval_steps=20,"
         "log_interval=30,num_envs=2,total_steps=120"
         for a in ("0.3", "0.9")
     ]  # no directory named after the grid.* overrides is left

@@ -246,6 +246,7 @@ def test_q_mlp_trains_through_the_trainer_for_every_algorithm_and_env():
                 "log_interval=20",
                 "eval_interval=40",
                 "eval_steps=20",
+                "env.max_steps=30",  # an evaluation plays the episodes it started to the end
                 "q.learning_starts=32",
                 "q.batch_size=32",
             )
@@ -434,6 +435,7 @@ def test_a_network_run_inside_a_batch_of_runs_is_the_run_alone(extra):
         "log_interval=20",
         "eval_interval=40",
         "eval_steps=20",
+        "env.max_steps=30",  # short episodes: an evaluation plays the ones it started to the end
         "q.learning_starts=32",
         "q.batch_size=32",
         *extra,

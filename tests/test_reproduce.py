@@ -91,18 +91,17 @@ def test_a_quick_reproduction_never_writes_the_tracked_report(tmp_path):
 
 def test_reproduction_end_to_end(tmp_path, capsys):
     out, runs = tmp_path / "docs", tmp_path / "runs"
-    # Short greedy evaluations (eval_steps=50): the pipeline is tested, not the numbers.
-    argv = ["--quick", "--steps", "200", "--out", str(out), "--runs", str(runs), "log_interval=20",
-            "eval_steps=50"]  # fmt: skip
+    # Short greedy evaluations (eval_steps=50) and short episodes (an evaluation plays the
+    # episodes it started to their end): the pipeline is tested, not the numbers.
+    extra = ["log_interval=20", "eval_steps=50", "env.max_steps=50"]
+    argv = ["--quick", "--steps", "200", "--out", str(out), "--runs", str(runs), *extra]
     assert rp.main(argv) == 0
     for name in ("fig2_fig3_dq.png", "fig4_tasks.png", "fig7_captures.png"):
         png = (out / "figures" / "reproduction" / name).read_bytes()
         assert png[:8] == PNG and len(png) > 10_000, name
 
     # Every job of the plan trained, into train.py's layout below <runs>/quick/<experiment>/.
-    plan = rp.make_plan(
-        quick=True, seeds=None, extra=["log_interval=20", "eval_steps=50"], steps=200
-    )
+    plan = rp.make_plan(quick=True, seeds=None, extra=extra, steps=200)
     for job in plan.jobs:
         first = Path(
             runs, "quick", job.experiment, *compose_config(job.overrides).run_dir.parts[1:]
@@ -118,7 +117,7 @@ def test_reproduction_end_to_end(tmp_path, capsys):
     # The report states what the summaries say.
     report = (out / "reproduction.md").read_text()
     assert report.startswith("# Reproduction of the paper's experiments")
-    command = "python scripts/reproduce_paper.py --quick --steps 200 log_interval=20 eval_steps=50"
+    command = "python scripts/reproduce_paper.py --quick --steps 200 " + " ".join(extra)
     assert f"`{command}`" in report
     assert "(2 seeds per curve, seeds 5-6, none of which tuned a default" in report
     assert "moving target 200 steps" in report and "22 jobs of 2 runs each in" in report
