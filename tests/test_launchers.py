@@ -23,7 +23,7 @@ import pytest
 from helpers import ROOT, load_script
 
 TINY = ["robots=2", "env.grid_size=5", "total_steps=300", "num_envs=4", "eval_interval=300",
-        "eval_steps=100", "eval_envs=2", "progress=false"]  # fmt: skip
+        "eval_steps=100", "eval_envs=2", "env.max_steps=50", "progress=false"]  # fmt: skip
 
 
 def _multirun(sweep, *overrides: str) -> str:

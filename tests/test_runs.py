@@ -280,7 +280,7 @@ def test_sweep_jobs_that_differ_in_logging_keys_get_directories_of_their_own(tmp
     them keeps four runs (it used to keep one summary.json of four)."""
     sweep = tmp_path / "sweep"
     train_py(
-        "-m", "robots=2", "num_envs=2", "total_steps=100", "eval_interval=50",
+        "-m", "robots=2", "num_envs=2", "total_steps=100", "eval_interval=50", "env.max_steps=30",
         "eval_steps=10,20", "log_interval=25,50", "progress=false", f"hydra.sweep.dir={sweep}",
     )  # fmt: skip
     summaries = sorted(sweep.rglob("summary.json"))

@@ -80,8 +80,9 @@ def test_a_second_writer_of_a_run_directory_is_refused(tmp_path):
     assert trainer.train(run_dir)["completed"]  # released: the directory can be written again
 
 
+# env.max_steps=50: an evaluation plays the episodes it started to their end; short ones.
 RUN = ("robots=2", "num_envs=4", "total_steps=800", "log_interval=50", "eval_interval=250",
-       "eval_steps=50", "checkpoint_interval=150", "progress=false")  # fmt: skip
+       "eval_steps=50", "env.max_steps=50", "checkpoint_interval=150", "progress=false")  # fmt: skip
 
 
 def _files(run_dir) -> dict:
