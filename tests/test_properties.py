@@ -60,6 +60,9 @@ def train_configs(draw):
     ]
     if task == "moving_target":
         overrides.append(f"env.grid_size={draw(st.integers(2, 7))}")
+        # episodes that end within the run, and evaluations (played to the end of their
+        # episodes) that stay short
+        overrides.append(f"env.max_steps={draw(st.integers(3, 30))}")
         overrides.append(f"env.observation={draw(st.sampled_from(['relative', 'absolute']))}")
     if neural:
         # (algo.beta: the box task's presets learn with hysteresis, a tabular step size)

@@ -183,6 +183,7 @@ def test_every_algorithm_on_every_env_through_train_py(tmp_path, train_py):
         "log_interval=10",
         "eval_steps=20",
         "eval_envs=2",
+        "env.max_steps=30",  # the final evaluation plays its episodes to their end: short ones
         "progress=false",
         f"hydra.sweep.dir={sweep}",
     )
