@@ -7,11 +7,11 @@ its run's seed and its index within the run, never from its position in the batc
 hashes ``(key, counter, stream, element)`` with a small integer mix. The state is just tensors and
 ints (keys, a counter), which makes it trivial to checkpoint and to move between devices.
 
-The mix is ``lowbias32`` (Chris Wellons' hash prospector; bias ~0.17). A draw computes it in
-int32 tensors (:func:`mix32_bits`), whose multiplies wrap modulo ``2**32`` as the unsigned hash
-needs, with the right shifts masked to make them logical: the same 32 bits as the int64 version
-(:func:`mix32`, masked to 32 bits after every multiply), in 4-byte lanes, and with shifts a CPU
-vectorises (AVX2 has no 64-bit arithmetic shift; the int64 shifts were a quarter of acting).
+The mix is ``lowbias32`` (Chris Wellons' hash prospector; bias ~0.17), computed in int32
+tensors (:func:`mix32_bits`), whose multiplies wrap modulo ``2**32`` as the unsigned hash needs,
+with the right shifts masked to make them logical: 4-byte lanes, and shifts a CPU vectorises
+(AVX2 has no 64-bit arithmetic shift; done in int64, the shifts were a quarter of acting).
+:func:`mix32` is the same mix for int64 tensors holding 32-bit values (keys, salts).
 Uniform floats take the top 24 bits; integers in ``[0, k)`` use ``(u * k) >> 32`` (Lemire's
 multiply-shift, bias < k / 2**32).
 """
@@ -28,19 +28,9 @@ _M1, _M2 = 0x7FEB352D, 0x846CA68B  # lowbias32 multipliers
 
 
 def mix32(x: torch.Tensor) -> torch.Tensor:
-    """``lowbias32`` on int64 tensors holding 32-bit values; returns values in ``[0, 2**32)``.
-
-    In place on its own copy (the first ``&``): a large batch's temporaries are fresh pages on a
-    CPU, and these ten passes are most of a draw, so four allocations instead of ten halve
-    its time at ``[16384, 8]``. A compiled step fuses them whichever way they are written.
-    """
-    x = x & MASK32
-    x ^= x >> 16
-    x.mul_(_M1).bitwise_and_(MASK32)
-    x ^= x >> 15
-    x.mul_(_M2).bitwise_and_(MASK32)
-    x ^= x >> 16
-    return x
+    """``lowbias32`` of the low 32 bits of an int64 tensor; int64 values in ``[0, 2**32)``
+    (:func:`mix32_bits` in int32 lanes: the one statement of the formula)."""
+    return mix32_bits(int32_bits(x)).long() & MASK32
 
 
 def _signed32(x: int) -> int:
@@ -49,16 +39,24 @@ def _signed32(x: int) -> int:
     return x - (1 << 32) if x >> 31 else x
 
 
+def int32_bits(x: torch.Tensor) -> torch.Tensor:
+    """The low 32 bits of an int64 tensor as int32 bit patterns (:func:`_signed32` elementwise;
+    the subtraction keeps the cast in range, so it wraps nowhere)."""
+    x = x & MASK32
+    return (x - ((x >> 31) << 32)).to(torch.int32)
+
+
 _M1_I32, _M2_I32, _GOLDEN_I32 = _signed32(_M1), _signed32(_M2), _signed32(_GOLDEN)
 
 
 def mix32_bits(x: torch.Tensor) -> torch.Tensor:
-    """:func:`mix32` on int32 tensors: ``x`` and the result hold 32-bit patterns (an int32 read
-    as unsigned), ``mix32_bits(x) == mix32(x & MASK32)`` bit for bit.
+    """``lowbias32`` on int32 tensors: ``x`` and the result hold 32-bit patterns (an int32
+    read as unsigned).
 
-    int32 multiplies and adds wrap modulo ``2**32`` on every backend torch has (the tests check
-    this one against :func:`mix32`); ``>>`` is arithmetic on a signed type, so each shift is
-    masked to the bits a logical shift keeps. In place on its own copy, as :func:`mix32`.
+    int32 multiplies wrap modulo ``2**32`` on every backend torch has (the tests check the
+    result against a plain-Python ``lowbias32``); ``>>`` is arithmetic on a signed type, so
+    each shift is masked to the bits a logical shift keeps. In place on its own copy (the first
+    xor): a large batch's temporaries are fresh pages on a CPU, so few allocations matter.
     """
     x = x ^ ((x >> 16) & 0xFFFF)
     x.mul_(_M1_I32)
@@ -161,8 +159,7 @@ class CounterRNG:
         c = self.clock.value() if counter is None else int(counter)
         salt = stream_salt(c, stream)
         keys = self.keys if rows is None else self.keys.index_select(0, rows)
-        base = keys ^ salt  # [K] in [0, 2**32)
-        return (base - ((base >> 31) << 32)).to(torch.int32).unsqueeze(-1)  # [K, 1] its bits
+        return int32_bits(keys ^ salt).unsqueeze(-1)  # [K, 1]
 
     def bits32(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """The draws of :meth:`bits` as int32 bit patterns ``[K, *shape]`` (``bits`` is

@@ -56,9 +56,9 @@ def assert_same_training(native: Trainer, torch_step: Trainer) -> None:
 
 @pytest.mark.parametrize("overrides", CASES, ids=lambda o: " ".join(o))
 def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
-    common = [*overrides, "total_steps=100", "log_interval=25", "eval_interval=50", "eval_steps=40"]
-    if not any(o.startswith("env.max_steps=") for o in overrides):
-        common.append("env.max_steps=40")  # evaluations play their episodes out: short ones
+    # env.max_steps first, so that a case's own wins: evaluations play their episodes out
+    common = ["env.max_steps=40", *overrides, "total_steps=100", "log_interval=25",
+              "eval_interval=50", "eval_steps=40"]  # fmt: skip
     torch_step = Trainer(config(*common))
     native = Trainer(config(*common, "native=true"))
     torch_step.train()

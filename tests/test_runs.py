@@ -14,14 +14,16 @@ from dcm_torchrl.trainer import Trainer
 
 
 # ---------------------------------------------------------------------------- the RNG
-def test_mix32_matches_a_python_reference():
-    def lowbias32(x):
-        x ^= x >> 16
-        x = (x * 0x7FEB352D) & 0xFFFFFFFF
-        x ^= x >> 15
-        x = (x * 0x846CA68B) & 0xFFFFFFFF
-        return x ^ (x >> 16)
+def lowbias32(x: int) -> int:
+    """The hash written out on Python ints: the reference the tensor mixes must reproduce."""
+    x ^= x >> 16
+    x = (x * 0x7FEB352D) & 0xFFFFFFFF
+    x ^= x >> 15
+    x = (x * 0x846CA68B) & 0xFFFFFFFF
+    return x ^ (x >> 16)
 
+
+def test_mix32_matches_a_python_reference():
     xs = [0, 1, 2, 12345, 2**31 - 1, 2**31, 2**32 - 1]
     assert mix32(torch.tensor(xs)).tolist() == [lowbias32(x) for x in xs]
 
@@ -38,7 +40,8 @@ def test_the_int32_mix_has_the_bits_of_the_int64_one():
     )  # int64 holding int32 values
     mixed = mix32_bits(xs.to(torch.int32))
     assert mixed.dtype == torch.int32
-    assert torch.equal(mixed.long() & MASK32, mix32(xs & MASK32))
+    expected = [lowbias32(x) for x in (xs & MASK32).tolist()]
+    assert (mixed.long() & MASK32).tolist() == expected
 
 
 def test_draws_are_the_documented_formula():
