@@ -94,7 +94,8 @@ def test_the_collector_example_trains_tabular_and_neural_dcm():
     """docs/examples/torchrl_collector.py: TorchRL's Collector drives both learners; each
     greedy policy ends far above the untrained one (seeds 0-5 of the tabular one: 65-201
     captures per 1000 steps, seeds 0-3 of the neural one: 235-236, untrained 0.4-14 when this
-    was written; the bounds leave a margin)."""
+    was written; seed 0 since evaluations end their episodes after 100 steps: 213, 236 and 1;
+    the bounds leave a margin)."""
     import sys
 
     from helpers import ROOT
@@ -117,13 +118,20 @@ def test_the_collector_example_trains_tabular_and_neural_dcm():
 
 # ---------------------------------------------------------------------------- network learners
 def _neural(
-    correlation="uniform", *, tau=0.02, learning_starts=256, batch_size=128, seed=1, hard=0
+    correlation="uniform",
+    *,
+    tau=0.02,
+    learning_starts=256,
+    batch_size=128,
+    seed=1,
+    hard=0,
+    decay=700,
 ):
     env = MovingTargetEnv(n_robots=2, num_envs=16, grid_size=4, max_steps=100, seed=seed)
     torch.manual_seed(seed)
     net = OneHotMLP(2, env.n_states, 4, depth=1, num_cells=64)
     loss = DCMLoss(net, make_correlation(correlation, 2), gamma=0.9, delay_value=True)
-    policy = EpsilonGreedyPolicy(1.0, schedule=Schedule(1.0, 0.05, 700), seeds=[seed])
+    policy = EpsilonGreedyPolicy(1.0, schedule=Schedule(1.0, 0.05, decay), seeds=[seed])
     learner = NeuralLearner(
         net,
         loss,
@@ -207,11 +215,12 @@ def test_a_hard_update_copies_the_target_every_k_gradient_steps():
 
 
 def test_a_network_learns_to_capture_on_a_small_grid():
-    """Neural DCM (uniform f) and neural IQL (f = I), trained from a fresh MLP for 1000 joint
-    steps of 16 envs on a 4 x 4 grid: the greedy policy catches the target far more often than
-    the untrained one (measured: ~5 -> ~300 per 1000 steps; asserted with a wide margin)."""
+    """Neural DCM (uniform f) and neural IQL (f = I), trained from a fresh MLP for 400 joint
+    steps of 16 envs on a 4 x 4 grid (epsilon 1 -> 0.05 over 250 steps, learning from step
+    128): the greedy policy catches the target far more often than the untrained one
+    (measured on seeds 1-3: ~3 -> 289-298 per 1000 steps; asserted with a wide margin)."""
     for correlation in ("uniform", "identity"):
-        env, learner = _neural(correlation)
+        env, learner = _neural(correlation, learning_starts=128, decay=250)
         evaluation = MovingTargetEnv(n_robots=2, num_envs=16, grid_size=4, max_steps=100, seed=9)
         evaluator = GreedyEvaluator(evaluation, seed=7)
 
@@ -220,7 +229,7 @@ def test_a_network_learns_to_capture_on_a_small_grid():
 
         before = captures()
         env.reset()
-        for k in range(1000):
+        for k in range(400):
             learner.policy.set_step(k)
             obs, _ = env.observation()
             t = env.step_tensors(learner.policy.sample(learner.action_values(obs)))

@@ -100,19 +100,25 @@ def test_reproduction_end_to_end(tmp_path, capsys):
         png = (out / "figures" / "reproduction" / name).read_bytes()
         assert png[:8] == PNG and len(png) > 10_000, name
 
-    # Every job of the plan trained, into train.py's layout below <runs>/quick/<experiment>/.
+    # Every job of the plan trained, into train.py's layout below <runs>/quick/<experiment>/:
+    # the directories the script printed, in plan order, checked against a composition of the
+    # job's overrides for the first job of each experiment (a composition takes about 0.5 s).
     plan = rp.make_plan(quick=True, seeds=None, extra=extra, steps=200)
-    for job in plan.jobs:
-        first = Path(
-            runs, "quick", job.experiment, *compose_config(job.overrides).run_dir.parts[1:]
-        )
+    printed = re.findall(r"^\[\d+/22\] (.+)$", capsys.readouterr().out, re.MULTILINE)
+    assert len(printed) == len(set(printed)) == len(plan.jobs)
+    composed = set()
+    for job, first in zip(plan.jobs, map(Path, printed), strict=True):
+        assert first.is_relative_to(runs / "quick" / job.experiment), (job, first)
+        if job.experiment not in composed:
+            composed.add(job.experiment)
+            layout = compose_config(job.overrides).run_dir.parts[1:]
+            assert first == Path(runs, "quick", job.experiment, *layout), job
         for seed in (5, 6):  # runs=2 lays its runs out as the seeds' own directories
             summary = json.loads((first.parent / f"seed_{seed}" / "summary.json").read_text())
             assert summary["completed"] and summary["steps"] == 200 and summary["seed"] == seed
             assert summary["history"]["step"] == list(range(20, 201, 20))  # 10 windows
             assert summary["eval_history"]["step"] == [40, 80, 120, 160, 200]
     assert len(list(runs.rglob("summary.json"))) == 2 * len(plan.jobs) == 44
-    assert f"[22/22] {runs / 'quick'}" in capsys.readouterr().out
 
     # The report states what the summaries say.
     report = (out / "reproduction.md").read_text()

@@ -27,13 +27,18 @@ from dcm_torchrl.modules import q_value_module
 B, T = 16, 20  # environments, steps per collected batch
 
 
-def make_env(encoding: str, seed: int) -> MovingTargetEnv:
-    return MovingTargetEnv(n_robots=2, num_envs=B, grid_size=5, encoding=encoding, seed=seed)
+def make_env(encoding: str, seed: int, max_steps: int = 500) -> MovingTargetEnv:
+    return MovingTargetEnv(
+        n_robots=2, num_envs=B, grid_size=5, encoding=encoding, seed=seed, max_steps=max_steps
+    )
 
 
 def greedy_captures(learner, encoding: str, seed: int = 100) -> float:
-    """Captures per 1000 steps of the greedy policy on a fresh env (its own seed)."""
-    (result,) = GreedyEvaluator(make_env(encoding, seed), seed).evaluate(
+    """Captures per 1000 steps of the greedy policy on a fresh env (its own seed).
+
+    Episodes of at most 100 steps: the evaluator plays the episodes it started to their end,
+    and a policy that never catches the target would otherwise add up to 500 steps to it."""
+    (result,) = GreedyEvaluator(make_env(encoding, seed, max_steps=100), seed).evaluate(
         learner.action_values, steps=300
     )
     return result["captures_per_1000_steps"]
