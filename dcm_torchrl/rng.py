@@ -14,17 +14,26 @@ with the right shifts masked to make them logical: 4-byte lanes, and shifts a CP
 :func:`mix32` is the same mix for int64 tensors holding 32-bit values (keys, salts).
 Uniform floats take the top 24 bits; integers in ``[0, k)`` use ``(u * k) >> 32`` (Lemire's
 multiply-shift, bias < k / 2**32).
+
+A small draw (at most :data:`HOST_DRAW_LIMIT` numbers, eager on a CPU) is hashed in Python ints
+by :func:`mix32_int` and handed over as one tensor: the same bits (a test checks), for a tenth of
+the time. A torch op on a few elements costs microseconds of dispatch whatever its size, and a
+draw is a dozen of them; with the default 16 environments, draws were a fifth of a training run.
 """
 
 from __future__ import annotations
 
 import torch
 
-from dcm_torchrl.compiled import DeviceCounter
+from dcm_torchrl.compiled import DeviceCounter, host_read_is_free
 
 MASK32 = 0xFFFFFFFF
 _GOLDEN = 0x9E3779B9  # 2**32 / phi, odd: spreads consecutive element indices
 _M1, _M2 = 0x7FEB352D, 0x846CA68B  # lowbias32 multipliers
+#: Draws of at most this many numbers are hashed on the host (eager on a CPU); measured on the
+#: 2-core CPU of docs/performance.md: 16 numbers 20 us there vs 180 us in tensors, 128 numbers
+#: 110 us vs 190 us, and even at 256 the host is not slower.
+HOST_DRAW_LIMIT = 64
 
 
 def mix32(x: torch.Tensor) -> torch.Tensor:
@@ -134,6 +143,20 @@ class CounterRNG:
         self.clock = DeviceCounter(counter, keys.device)
 
     @property
+    def keys(self) -> torch.Tensor:
+        """``[K]`` int64 in ``[0, 2**32)``; assign a new tensor to change them (not in place)."""
+        return self._keys
+
+    @keys.setter
+    def keys(self, keys: torch.Tensor) -> None:
+        self._keys = keys  # [K] int64
+        # The same 32 bits as int32, once: a draw then starts with one xor, not a conversion
+        # (five ops, which at a few environments cost as much as the hash itself).
+        self._keys32 = int32_bits(keys)  # [K] int32
+        small = keys.device.type == "cpu" and keys.numel() <= HOST_DRAW_LIMIT
+        self._host_keys = keys.tolist() if small else None  # for host draws of every key
+
+    @property
     def counter(self) -> int:
         return self.clock.host
 
@@ -157,9 +180,10 @@ class CounterRNG:
         (halving the integer ops per draw, which dominate the cost of a draw in eager mode).
         """
         c = self.clock.value() if counter is None else int(counter)
-        salt = stream_salt(c, stream)
-        keys = self.keys if rows is None else self.keys.index_select(0, rows)
-        return int32_bits(keys ^ salt).unsqueeze(-1)  # [K, 1]
+        salt = stream_salt(c, stream)  # the low 32 bits of key ^ salt are key32 ^ salt32
+        salt = _signed32(salt) if isinstance(salt, int) else int32_bits(salt)
+        keys = self._keys32 if rows is None else self._keys32.index_select(0, rows)
+        return (keys ^ salt).unsqueeze(-1)  # [K, 1]
 
     def bits32(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """The draws of :meth:`bits` as int32 bit patterns ``[K, *shape]`` (``bits`` is
@@ -168,9 +192,28 @@ class CounterRNG:
         size = 1
         for s in shape:
             size *= s
+        drawn = size * (self._keys.numel() if rows is None else rows.numel())
+        if drawn <= HOST_DRAW_LIMIT and host_read_is_free(self.device):
+            return self._host_bits32(shape, size, stream, counter, rows)
         element = torch.arange(size, dtype=torch.int32, device=self.device)
         element.mul_(_GOLDEN_I32)  # [E] index * golden, modulo 2**32
         return mix32_bits(self._base(stream, counter, rows) + element).view(-1, *shape)
+
+    def _host_bits32(self, shape, size: int, stream: int, counter, rows) -> torch.Tensor:
+        """:meth:`bits32` of a small draw, hashed in Python ints (see the module docstring):
+        ``mix32((key ^ salt) + element * golden)``, as the tensor path computes it."""
+        c = self.clock.host if counter is None else int(counter)
+        salt = stream_salt(c, stream)
+        if rows is not None:
+            keys = self._keys.index_select(0, rows).tolist()
+        elif self._host_keys is not None:
+            keys = self._host_keys
+        else:  # keys on the host, but more of them than a host draw of every key takes
+            keys = self._keys.tolist()
+        steps = [e * _GOLDEN for e in range(size)]
+        drawn = [mix32_int((key ^ salt) + step) for key in keys for step in steps]
+        signed = [x - (1 << 32) if x >> 31 else x for x in drawn]  # int32 bit patterns
+        return torch.tensor(signed, dtype=torch.int32).view(-1, *shape)  # [K, *shape]
 
     def bits(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``.

@@ -8,6 +8,7 @@ import pytest
 import torch
 from helpers import config
 
+from dcm_torchrl import rng as rng_module
 from dcm_torchrl.envs import BoxPushingEnv, MovingTargetEnv
 from dcm_torchrl.rng import MASK32, CounterRNG, env_keys, mix32, mix32_bits, stream_salt
 from dcm_torchrl.trainer import Trainer
@@ -44,19 +45,42 @@ def test_the_int32_mix_has_the_bits_of_the_int64_one():
     assert (mixed.long() & MASK32).tolist() == expected
 
 
-def test_draws_are_the_documented_formula():
+@pytest.mark.parametrize("per_run", [300, 2], ids=["tensor draw", "host draw"])
+def test_draws_are_the_documented_formula(per_run):
     """``bits`` is ``mix32((key ^ salt) + element * golden)`` in 32 bits, ``uniform`` its top
     24 bits plus a half over 2**24: the int64 formula written out, which the int32 lanes of
-    :class:`CounterRNG` must reproduce bit for bit."""
-    rng = CounterRNG(env_keys([0, 5], per_run=300))
+    :class:`CounterRNG` (and, for a small draw, its Python ints) must reproduce bit for bit."""
+    rng = CounterRNG(env_keys([0, 5], per_run=per_run))
     rng.advance(2**32 + 17)  # a clock past 32 bits
     salt = stream_salt(rng.counter, 3)
     element = torch.arange(6, dtype=torch.int64) * 0x9E3779B9  # [E]
-    expected = mix32((rng.keys ^ salt).unsqueeze(-1) + element).view(600, 2, 3)
+    expected = mix32((rng.keys ^ salt).unsqueeze(-1) + element).view(2 * per_run, 2, 3)
+    assert (expected.numel() <= rng_module.HOST_DRAW_LIMIT) == (per_run == 2)
     assert torch.equal(rng.bits((2, 3), 3), expected)
     top = (expected >> 8).to(torch.float32)
     assert torch.equal(rng.uniform((2, 3), 3), (top + 0.5) * (1.0 / (1 << 24)))
     assert torch.equal(rng.randint(7, (2, 3), 3), (expected * 7) >> 32)
+
+
+def test_a_host_draw_is_the_tensor_draw(monkeypatch):
+    """Small draws are hashed in Python ints: for every size up to the limit, with and without
+    ``rows``, at counters past 32 bits and streams of every kind, the tensors' numbers."""
+    g = torch.Generator().manual_seed(0)
+    for k in range(40):
+        n_keys = int(torch.randint(1, 20, (), generator=g))
+        shape = tuple(
+            torch.randint(1, 4, (int(torch.randint(0, 3, (), generator=g)),), generator=g).tolist()
+        )
+        rng = CounterRNG(env_keys([k, k + 100], per_run=n_keys), counter=k * 2**31 + k)
+        rows = torch.randperm(2 * n_keys, generator=g)[: n_keys // 2] if k % 2 else None
+        stream = int(torch.randint(0, 2**20, (), generator=g))
+        draws = []
+        for limit in (rng_module.HOST_DRAW_LIMIT, 0):  # as shipped, then always in tensors
+            monkeypatch.setattr(rng_module, "HOST_DRAW_LIMIT", limit)
+            draws.append((rng.bits32(shape, stream, rows=rows), rng.uniform(shape, stream, rows=rows),
+                          rng.randint(5, shape, stream, rows=rows)))  # fmt: skip
+        for host, tensor in zip(*draws, strict=True):
+            assert host.dtype == tensor.dtype and torch.equal(host, tensor), (k, shape, rows)
 
 
 def test_uniform_bits_and_integers():
