@@ -16,8 +16,8 @@ Uniform floats take the top 24 bits; integers in ``[0, k)`` use ``(u * k) >> 32`
 multiply-shift, bias < k / 2**32).
 
 A small draw (at most :data:`HOST_DRAW_LIMIT` numbers, eager on a CPU) is hashed in Python ints
-by :func:`mix32_int` and handed over as one tensor: the same bits (a test checks), for a tenth of
-the time. A torch op on a few elements costs microseconds of dispatch whatever its size, and a
+by :func:`mix32_int` and handed over as one tensor: the same bits (a test checks), in a quarter
+to two thirds of the time. A torch op on a few elements costs microseconds of dispatch whatever its size, and a
 draw is a dozen of them; with the default 16 environments, draws were a fifth of a training run.
 """
 
@@ -30,9 +30,9 @@ from dcm_torchrl.compiled import DeviceCounter, host_read_is_free
 MASK32 = 0xFFFFFFFF
 _GOLDEN = 0x9E3779B9  # 2**32 / phi, odd: spreads consecutive element indices
 _M1, _M2 = 0x7FEB352D, 0x846CA68B  # lowbias32 multipliers
-#: Draws of at most this many numbers are hashed on the host (eager on a CPU); measured on the
-#: 2-core CPU of docs/performance.md: 16 numbers 20 us there vs 180 us in tensors, 128 numbers
-#: 110 us vs 190 us, and even at 256 the host is not slower.
+#: Draws of at most this many numbers are hashed on the host (eager on a CPU). Measured on the
+#: 2-core CPU of docs/performance.md's seventh round: 8 numbers 47 us, 16 55 us, 64 117 us on
+#: the host, about 180 us in tensors at any of these sizes; at 128 the host is no faster.
 HOST_DRAW_LIMIT = 64
 
 
@@ -153,8 +153,6 @@ class CounterRNG:
         # The same 32 bits as int32, once: a draw then starts with one xor, not a conversion
         # (five ops, which at a few environments cost as much as the hash itself).
         self._keys32 = int32_bits(keys)  # [K] int32
-        small = keys.device.type == "cpu" and keys.numel() <= HOST_DRAW_LIMIT
-        self._host_keys = keys.tolist() if small else None  # for host draws of every key
 
     @property
     def counter(self) -> int:
@@ -204,12 +202,7 @@ class CounterRNG:
         ``mix32((key ^ salt) + element * golden)``, as the tensor path computes it."""
         c = self.clock.host if counter is None else int(counter)
         salt = stream_salt(c, stream)
-        if rows is not None:
-            keys = self._keys.index_select(0, rows).tolist()
-        elif self._host_keys is not None:
-            keys = self._host_keys
-        else:  # keys on the host, but more of them than a host draw of every key takes
-            keys = self._keys.tolist()
+        keys = (self._keys if rows is None else self._keys.index_select(0, rows)).tolist()
         steps = [e * _GOLDEN for e in range(size)]
         drawn = [mix32_int((key ^ salt) + step) for key in keys for step in steps]
         signed = [x - (1 << 32) if x >> 31 else x for x in drawn]  # int32 bit patterns
