@@ -191,7 +191,7 @@ class CounterRNG:
         for s in shape:
             size *= s
         drawn = size * (self._keys.numel() if rows is None else rows.numel())
-        if drawn <= HOST_DRAW_LIMIT and host_read_is_free(self.device):
+        if host_read_is_free(self.device) and drawn <= HOST_DRAW_LIMIT:
             return self._host_bits32(shape, size, stream, counter, rows)
         element = torch.arange(size, dtype=torch.int32, device=self.device)
         element.mul_(_GOLDEN_I32)  # [E] index * golden, modulo 2**32
@@ -206,7 +206,7 @@ class CounterRNG:
         steps = [e * _GOLDEN for e in range(size)]
         drawn = [mix32_int((key ^ salt) + step) for key in keys for step in steps]
         signed = [x - (1 << 32) if x >> 31 else x for x in drawn]  # int32 bit patterns
-        return torch.tensor(signed, dtype=torch.int32).view(-1, *shape)  # [K, *shape]
+        return torch.tensor(signed, dtype=torch.int32, device=self.device).view(-1, *shape)
 
     def bits(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``.

@@ -16,8 +16,9 @@ def _share_the_cores_between_workers() -> None:
 
     Why: torch sizes its pool to every core in every worker, so ``-n 2`` on 2 cores runs 4
     spinning OpenMP threads on 2 cores. Small ops then wait on each other: the checkpoint and
-    learner tests took 164 s that way and 122 s with one thread per worker. No test depends
-    on the thread count; those that are about threads (the native kernel's) set it themselves.
+    learner tests took 164 s that way and 122 s with one thread per worker. The native kernel
+    takes torch's thread count too, so its thread test (``test_native.py``) sets the counts
+    it compares itself.
     """
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if workers <= 1:

@@ -108,7 +108,7 @@ def test_the_collector_example_trains_tabular_and_neural_dcm():
         sys.path.remove(str(examples))
     tabular = example.train_tabular()
     assert isinstance(tabular, TabularLearner)
-    assert example.greedy_captures(tabular, "index") > 100  # seed 0: 201
+    assert example.greedy_captures(tabular, "index") > 100  # seed 0: 213
     neural = example.train_neural()
     assert isinstance(neural, NeuralLearner) and len(neural.buffer) == 16 * 20 * 25
     assert example.greedy_captures(neural, "features") > 100

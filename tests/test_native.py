@@ -171,18 +171,20 @@ def test_the_drift_script_compares_eager_and_native(capsys):
 
 def test_one_thread_trains_as_two():
     """The threads split environments and robots, never one entry's sum: their number
-    changes no number."""
+    changes no number. The counts are set here: a pytest-xdist worker runs at its share of the
+    cores (tests/conftest.py), which may be one."""
     common = ["robots=8", "num_envs=64", "total_steps=60", "log_interval=20", "eval_interval=0"]
     torch_step = Trainer(config(*common))
     torch_step.train()
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
-        native = Trainer(config(*common, "native=true"))
-        native.train()
+        for count in (1, 2):
+            torch.set_num_threads(count)
+            native = Trainer(config(*common, "native=true"))
+            native.train()
+            assert_same_training(native, torch_step)
     finally:
         torch.set_num_threads(threads)
-    assert_same_training(native, torch_step)
 
 
 @pytest.mark.parametrize(

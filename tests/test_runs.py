@@ -63,20 +63,25 @@ def test_draws_are_the_documented_formula(per_run):
 
 
 def test_a_host_draw_is_the_tensor_draw(monkeypatch):
-    """Small draws are hashed in Python ints: for every size up to the limit, with and without
-    ``rows``, at counters past 32 bits and streams of every kind, the tensors' numbers."""
+    """Small draws are hashed in Python ints: on 40 random draws (2 to 342 numbers, on both
+    sides of the limit), the draws at the limit and just past it, with and without ``rows``
+    (empty ones too), at counters past 32 bits and large streams, the tensors' numbers."""
     g = torch.Generator().manual_seed(0)
+    cases = []  # (keys per run of 2 runs, shape, draw only some rows)
     for k in range(40):
         n_keys = int(torch.randint(1, 20, (), generator=g))
-        shape = tuple(
-            torch.randint(1, 4, (int(torch.randint(0, 3, (), generator=g)),), generator=g).tolist()
-        )
+        dims = int(torch.randint(0, 3, (), generator=g))
+        shape = tuple(torch.randint(1, 4, (dims,), generator=g).tolist())
+        cases.append((n_keys, shape, k % 2 == 1))
+    limit = rng_module.HOST_DRAW_LIMIT
+    cases += [(limit // 4, (2,), False), (limit // 2, (), False), (limit // 2 + 1, (), False)]
+    for k, (n_keys, shape, some_rows) in enumerate(cases):
         rng = CounterRNG(env_keys([k, k + 100], per_run=n_keys), counter=k * 2**31 + k)
-        rows = torch.randperm(2 * n_keys, generator=g)[: n_keys // 2] if k % 2 else None
+        rows = torch.randperm(2 * n_keys, generator=g)[: n_keys // 2] if some_rows else None
         stream = int(torch.randint(0, 2**20, (), generator=g))
         draws = []
-        for limit in (rng_module.HOST_DRAW_LIMIT, 0):  # as shipped, then always in tensors
-            monkeypatch.setattr(rng_module, "HOST_DRAW_LIMIT", limit)
+        for patched in (limit, -1):  # as shipped, then always in tensors (even an empty draw)
+            monkeypatch.setattr(rng_module, "HOST_DRAW_LIMIT", patched)
             draws.append((rng.bits32(shape, stream, rows=rows), rng.uniform(shape, stream, rows=rows),
                           rng.randint(5, shape, stream, rows=rows)))  # fmt: skip
         for host, tensor in zip(*draws, strict=True):

@@ -59,8 +59,8 @@ def train_tabular(batches: int = 25, seed: int = 0):
     """Tabular DCM (Boltzmann T = 1): Collector -> replay buffer -> the exact tabular step.
 
     ``alpha = 0.1``, not the paper's 0.9: replay revisits each transition many times, and with
-    0.9 an entry is little more than its last sampled target (the greedy policy then reaches
-    25-70 captures here instead of about 230).
+    0.9 an entry is little more than its last sampled target (seeds 0-2: the greedy policy
+    then reaches 39-104 captures here instead of 175-213).
     """
     torch.manual_seed(seed)  # TorchRL's RandomSampler draws from torch's global generator
     env = make_env("index", seed)
