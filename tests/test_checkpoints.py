@@ -140,19 +140,19 @@ def test_a_compiled_run_resumes_bitwise(tmp_path):
     """A compile=true run stopped by a signal resumes bit for bit. The compiled step is bitwise
     the eager one (tests/test_compile.py), so the reference is the eager run in one go, and
     the resumed half runs eagerly (``compile`` may change on resume): one compilation, not two,
-    for the suite's time."""
-    overrides = ("robots=3", "runs=2", "eval_interval=0")
+    for the suite's time. It is the configuration tests/test_compile.py and tests/test_bench.py
+    compile (B = 400, n = 2, the paper's settings, 500-step episodes, 20-step log windows), so
+    that with a cold inductor cache it can be a cache hit (a minute of a cold suite)."""
+    overrides = ("robots=2", "num_envs=400", "algo=dcm", "preset=paper", "eval_interval=0",
+                 "log_interval=20", "env.max_steps=500")  # fmt: skip
     a = Trainer(config(*SHORT, *overrides))
     a.train(tmp_path / "a")
     b = signal_at(Trainer(config(*SHORT, *overrides, "compile=true")), 70)
     with pytest.raises(Interrupted):
         b.train(tmp_path / "b")
-    resumed = Trainer.from_checkpoint(tmp_path / "b" / "seed_0", compile=False)
+    resumed = Trainer.from_checkpoint(tmp_path / "b", compile=False)
     resumed.train()
-    dirs = ["seed_0", "seed_1"]
-    assert_same_run(
-        a, resumed, [tmp_path / "a" / d for d in dirs], [tmp_path / "b" / d for d in dirs]
-    )
+    assert_same_run(a, resumed, [tmp_path / "a"], [tmp_path / "b"])
 
 
 def test_resume_from_a_periodic_checkpoint_drops_what_was_logged_after_it(tmp_path):
