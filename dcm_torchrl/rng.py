@@ -17,8 +17,9 @@ multiply-shift, bias < k / 2**32).
 
 A small draw (at most :data:`HOST_DRAW_LIMIT` numbers, eager on a CPU) is hashed in Python ints
 by :func:`mix32_int` and handed over as one tensor: the same bits (a test checks), in a quarter
-to two thirds of the time. A torch op on a few elements costs microseconds of dispatch whatever its size, and a
-draw is a dozen of them; with the default 16 environments, draws were a fifth of a training run.
+to two thirds of the time. A torch op on a few elements costs microseconds of dispatch whatever
+its size, and a draw is a dozen of them; with the default 16 environments, draws were a fifth of
+a training run.
 """
 
 from __future__ import annotations
@@ -169,6 +170,11 @@ class CounterRNG:
     def advance(self, steps: int = 1) -> None:
         self.clock.advance(steps)
 
+    def _salt(self, stream: int, counter: int | None):
+        """The salt of ``(counter, stream)``, the clock's when ``counter`` is None: a host int
+        in eager code, a 0-dim tensor inside a graph (see :func:`stream_salt`)."""
+        return stream_salt(self.clock.value() if counter is None else int(counter), stream)
+
     def _base(self, stream: int, counter: int | None, rows=None) -> torch.Tensor:
         """Per-key offset of (key, counter, stream), ``[K, 1]`` int32 (``[len(rows), 1]``:
         those keys), the 32 bits of ``key ^ salt``.
@@ -177,8 +183,7 @@ class CounterRNG:
         suffices here; the single mix per element in :meth:`bits` then decorrelates everything
         (halving the integer ops per draw, which dominate the cost of a draw in eager mode).
         """
-        c = self.clock.value() if counter is None else int(counter)
-        salt = stream_salt(c, stream)  # the low 32 bits of key ^ salt are key32 ^ salt32
+        salt = self._salt(stream, counter)  # the low 32 bits of key ^ salt: key32 ^ salt32
         salt = _signed32(salt) if isinstance(salt, int) else int32_bits(salt)
         keys = self._keys32 if rows is None else self._keys32.index_select(0, rows)
         return (keys ^ salt).unsqueeze(-1)  # [K, 1]
@@ -200,13 +205,11 @@ class CounterRNG:
     def _host_bits32(self, shape, size: int, stream: int, counter, rows) -> torch.Tensor:
         """:meth:`bits32` of a small draw, hashed in Python ints (see the module docstring):
         ``mix32((key ^ salt) + element * golden)``, as the tensor path computes it."""
-        c = self.clock.host if counter is None else int(counter)
-        salt = stream_salt(c, stream)
+        salt = self._salt(stream, counter)  # a host int: never called inside a graph
         keys = (self._keys if rows is None else self._keys.index_select(0, rows)).tolist()
         steps = [e * _GOLDEN for e in range(size)]
-        drawn = [mix32_int((key ^ salt) + step) for key in keys for step in steps]
-        signed = [x - (1 << 32) if x >> 31 else x for x in drawn]  # int32 bit patterns
-        return torch.tensor(signed, dtype=torch.int32, device=self.device).view(-1, *shape)
+        drawn = [_signed32(mix32_int((key ^ salt) + step)) for key in keys for step in steps]
+        return torch.tensor(drawn, dtype=torch.int32, device=self.device).view(-1, *shape)
 
     def bits(self, shape, stream: int = 0, counter: int | None = None, rows=None) -> torch.Tensor:
         """Uniform 32-bit integers ``[K, *shape]`` (int64) for ``(counter, stream)``.
