@@ -49,13 +49,18 @@ def tensordict_from_transition(t: Transition, keys) -> TensorDict:
                 keys.reward: t.reward.unsqueeze(-1),
                 keys.terminated: t.terminated.unsqueeze(-1),
                 "truncated": t.truncated.unsqueeze(-1),
-                keys.position: t.next_position,
             },
         },
         batch_size=[B],
         device=t.observation.device,
     )
+    if t.next_position is not None:  # asked for only where the loss reads it
+        td.set(("next", *_as_tuple(keys.position)), t.next_position)
     return td
+
+
+def _as_tuple(key) -> tuple:
+    return key if isinstance(key, tuple) else (key,)
 
 
 def transition_from_tensordict(batch: TensorDictBase, keys) -> Transition:
@@ -99,6 +104,13 @@ class Learner(nn.Module):
     def set_step(self, step: int) -> None:
         """Moves every schedule (exploration; a step size) to training step ``step``."""
         self.policy.set_step(step)
+
+    @property
+    def reads_positions(self) -> bool:
+        """Whether :meth:`step` reads the transitions' ``next_position`` (a dynamic
+        correlation matrix does). The trainer asks the env for the robots' coordinates only
+        then; a learner that does not say may read them."""
+        return True
 
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         """Learns from one batched joint step (the lean path: no TensorDict).
@@ -192,6 +204,10 @@ class TabularLearner(Learner):
 
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         return self.update_rule.step(t)
+
+    @property
+    def reads_positions(self) -> bool:
+        return self.loss is not None and self.loss.reads_positions
 
     def loss_keys(self):
         if self.loss is None:
@@ -330,6 +346,10 @@ class NeuralLearner(Learner):
         with torch.no_grad():
             q = self.q_network(self._by_run(observation))  # [*R, E, n, A]
         return q if self.n_runs == 1 else q.flatten(0, 1)  # [B, n, A]
+
+    @property
+    def reads_positions(self) -> bool:
+        return self.loss.reads_positions
 
     def loss_keys(self):
         return self.loss.tensor_keys

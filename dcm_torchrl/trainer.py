@@ -151,6 +151,9 @@ class Trainer:
         self._joint_step = self.joint_step
         self._window_steps = 0  # steps recorded in the metrics since the last window
         self.learner.policy.generator_for(self.env.num_envs)  # its keys, before any tracing
+        # The robots' coordinates in each transition only for a loss that reads them: the
+        # moving target keeps cells and would compute them (docs/performance.md, eighth round).
+        self._transition_positions = self.learner.reads_positions
         self._first_step_compiles = cfg.compile  # the progress bar says so until it returns
         #: Which step trains: "native" (the C++ step), "compiled" or "eager" (torch).
         self.step_impl = "compiled" if cfg.compile else "eager"
@@ -205,7 +208,7 @@ class Trainer:
         """
         observation, _ = self.env.observation()  # [B, n]
         action = self.learner.act(observation)  # [B, n]
-        t = self.env.step_tensors(action)
+        t = self.env.step_tensors(action, positions=self._transition_positions)
         stats = self.learner.step(t)  # dq, share [B, n]: the lean path of update
         self.metrics.record(t, stats, self.env.phase_of(t.observation))
         self.env.reset_finished(t.terminated | t.truncated)

@@ -26,4 +26,6 @@ class Transition(NamedTuple):
     next_waiting: torch.Tensor  # [B, n] bool
     terminated: torch.Tensor  # [B] bool
     truncated: torch.Tensor  # [B] bool
-    next_position: torch.Tensor  # [B, n, 2] int64
+    # [B, n, 2] int64 after the step; None where the caller asked for none
+    # (step_tensors(positions=False): the trainer, when its loss reads no positions)
+    next_position: torch.Tensor | None

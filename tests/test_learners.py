@@ -552,3 +552,52 @@ def test_the_tabular_step_with_more_samples_than_table_rows_is_the_step_per_samp
     for key in ("dq", "share"):
         assert torch.equal(stats[key], expected[key]), key
     assert stats["share"].sum() > 0 and table.abs().sum() > 0
+
+
+@pytest.mark.parametrize(
+    ("overrides", "reads"),
+    [
+        (("algo=dcm",), False),  # the uniform f
+        (("algo=iql",), False),
+        (("algo=vdn",), False),
+        (("algo=hysteretic",), False),
+        (("algo=reference",), False),  # learns nothing
+        (("algo=dcm", "algo.correlation=neighbors"), True),  # f from the positions after a step
+        (("algo=dcm", "algo.correlation=neighbors", "q=mlp"), True),
+    ],
+)
+def test_the_trainer_asks_for_positions_only_where_its_loss_reads_them(overrides, reads):
+    """A moving-target step computes the robots' coordinates only for a dynamic f: its
+    transitions carry them then, and are otherwise the same."""
+    from dcm_torchrl.trainer import Trainer
+
+    trainer = Trainer(config("robots=3", "num_envs=4", "eval_interval=0", *overrides))
+    assert trainer.learner.reads_positions is reads
+    t = trainer.train_step()
+    assert (t.next_position is not None) is reads
+    if reads:  # the positions after the step: before the reset, as the next observation
+        observed = trainer.env._encode(
+            trainer.env._internal(
+                {
+                    "position": t.next_position,
+                    "target": trainer.env.state["target"],
+                    "waiting": t.next_waiting,
+                }
+            )
+        )
+        done = t.terminated | t.truncated
+        assert torch.equal(observed[~done], t.next_observation[~done])
+
+
+def test_a_loss_that_does_not_say_gets_the_positions():
+    """A user's loss subclass may read ``next_position`` in its own ``td_error``: unless it
+    says otherwise it is given them."""
+
+    class MyLoss(DCMLoss.__mro__[1]):  # MultiRobotTDLoss
+        def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
+            return reward - q_taken, ~waiting
+
+    loss = MyLoss(QTable(2, 5, 4), gamma=0.9)
+    assert loss.reads_positions
+    assert not DCMLoss(QTable(2, 5, 4), make_correlation("uniform", 2), gamma=0.9).reads_positions
+    assert DCMLoss(QTable(2, 5, 4), make_correlation("neighbors", 2), gamma=0.9).reads_positions

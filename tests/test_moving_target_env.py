@@ -192,7 +192,7 @@ def test_reset_never_puts_target_on_a_robot():
         env.step_tensors(torch.zeros(5000, 8, dtype=torch.int64))
         env.reset_finished(torch.ones(5000, dtype=torch.bool))
     # Each robot's start cell is (close to) uniform over the 100 cells.
-    spawn = env._fresh_state()["position"]  # the start states a reset now would use
+    spawn = env._readable(env._fresh_state())["position"]  # the start states a reset now uses
     cells = spawn[:, 0, 0] * 10 + spawn[:, 0, 1]
     assert torch.bincount(cells, minlength=100).min() > 20
 
@@ -252,3 +252,52 @@ def test_invariants_under_random_actions(n, grid_size, seed, steps):
         assert torch.equal(t.next_observation == env.holding_state, t.next_waiting)
         assert torch.equal(t.terminated, state["waiting"].all(-1))
         env.reset_finished(t.terminated | t.truncated)
+
+
+def test_cells_inside_coordinates_outside():
+    """The env keeps flat cells; ``env.state``, the tensordicts and ``set_env_state`` speak
+    coordinates as well, and a state given either way continues the same."""
+    from dcm_torchrl.envs import grid
+
+    env = MovingTargetEnv(n_robots=3, num_envs=6, grid_size=5, seed=3)
+    env.reset()
+    acts = torch.randint(0, 4, (30, 6, 3), generator=torch.Generator().manual_seed(0))
+    for k in range(12):
+        t = env.step_tensors(acts[k])
+        env.reset_finished(t.terminated | t.truncated)
+    inside, state = env._state, env.state
+    assert set(inside) == {"cell", "target_cell", "waiting", "step_count"}
+    assert torch.equal(state["position"], grid.cell_position(inside["cell"], 5))
+    assert torch.equal(state["target"], grid.cell_position(inside["target_cell"], 5))
+    td = env._observation_td()
+    assert torch.equal(td["agents", "position"], state["position"])
+    assert torch.equal(td["target_position"], state["target"])
+
+    saved = env.get_env_state()
+    assert set(saved["state"]) == set(inside)  # checkpoints keep the cells
+    as_coordinates = {
+        **saved,
+        "state": {
+            k: v for k, v in state.items() if k in ("position", "target", "waiting", "step_count")
+        },
+    }
+    runs = []
+    for form in (saved, as_coordinates):
+        env.set_env_state(form)
+        runs.append([env.step_tensors(acts[k]) for k in range(12, 20)])
+    for a, b in zip(*runs, strict=True):
+        for x, y in zip(a, b, strict=True):
+            assert torch.equal(x, y)
+
+
+def test_a_transition_without_positions_is_the_same_transition():
+    env = MovingTargetEnv(n_robots=4, num_envs=16, seed=2)
+    env.reset()
+    action = torch.randint(0, 4, (16, 4), generator=torch.Generator().manual_seed(5))
+    saved = env.get_env_state()
+    with_positions = env.step_tensors(action)
+    assert torch.equal(with_positions.next_position, env.state["position"])
+    env.set_env_state(saved)
+    without = env.step_tensors(action, positions=False)
+    assert without.next_position is None
+    assert all(torch.equal(x, y) for x, y in zip(with_positions[:-1], without[:-1], strict=True))

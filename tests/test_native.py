@@ -78,7 +78,8 @@ def test_torch_steps_between_native_steps_change_nothing():
         mixed._joint_step = native_step if k % 3 else mixed.joint_step
         t = mixed.train_step()
         if t is not None:
-            kept.append((t, {key: v.clone() for key, v in t._asdict().items()}))
+            tensors = {key: v for key, v in t._asdict().items() if v is not None}
+            kept.append((t, {key: v.clone() for key, v in tensors.items()}))
     mixed._joint_step = native_step
     assert_same_training(mixed, torch_step)
     for t, values in kept:  # no transition was written over

@@ -41,7 +41,7 @@ def deterministic_rollout(env, policy) -> torch.Tensor:
 def evaluator_actions(env, table) -> torch.Tensor:
     """The actions the greedy evaluation plays (its default policy), as the env receives them."""
     played, step = [], env.step_tensors
-    env.step_tensors = lambda action: played.append(action) or step(action)
+    env.step_tensors = lambda action, **kw: played.append(action) or step(action, **kw)
     GreedyEvaluator(env, seed=0).evaluate(table, STEPS)
     return torch.stack(played[:STEPS])
 

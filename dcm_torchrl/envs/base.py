@@ -226,8 +226,9 @@ class MultiRobotGridEnv(EnvBase):
     def _spawn(self, rows: torch.Tensor | None = None) -> State:
         """A fresh start state for every environment (drawn from ``self.rng`` at its clock).
 
-        Must contain ``"position"`` ``[B, n, 2]`` and ``"waiting"`` ``[B, n]``; ``"step_count"``
-        is added here.
+        Must contain ``"waiting"`` ``[B, n]`` and the robots' places: ``"position"``
+        ``[B, n, 2]``, or another form that :meth:`_readable` turns into it; ``"step_count"`` is
+        added here.
 
         ``rows`` (optional in a subclass): ``[K]`` indices of the environments that restart;
         then the start states of just those, ``[K, ...]``, equal to rows ``rows`` of the full
@@ -270,7 +271,24 @@ class MultiRobotGridEnv(EnvBase):
         return {}
 
     def _extra_observations(self, state: State) -> dict[str, torch.Tensor]:
+        """The tensors of :meth:`_extra_specs` from a :meth:`_readable` state."""
         return {}
+
+    def _readable(self, state: State) -> State:
+        """``state`` as its readers take it: with ``"position"`` ``[B, n, 2]``, what TorchRL's
+        tensordicts, pictures, :attr:`state` and dynamic correlation matrices read.
+
+        A task that keeps its robots in another form (the moving target: flat cells, so that
+        a step moves them with one gather and no coordinates) adds the coordinates here, on
+        demand, so the training step never computes them.
+        """
+        return state
+
+    def _internal(self, state: State) -> State:
+        """The inverse of :meth:`_readable` for a state given to :meth:`set_env_state` (a
+        hand-made or an older checkpoint's state may name coordinates the task keeps in
+        another form)."""
+        return state
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:
@@ -348,10 +366,11 @@ class MultiRobotGridEnv(EnvBase):
         state["step_count"] = torch.zeros(size, dtype=torch.int64, device=self.device)
         return state
 
-    def _transition(self, action: torch.Tensor) -> Transition:
+    def _transition(self, action: torch.Tensor, positions: bool = True) -> Transition:
         """Advances every environment by one joint step (the single source of truth).
 
         The pre-step observation is the one cached when the state was made (no recomputation).
+        ``positions``: whether the transition carries ``next_position`` (else None).
         """
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset() before stepping")
@@ -379,7 +398,7 @@ class MultiRobotGridEnv(EnvBase):
             next_waiting=next_state["waiting"],
             terminated=terminated,
             truncated=truncated,
-            next_position=next_state["position"],
+            next_position=self._readable(next_state)["position"] if positions else None,
         )
 
     def _check_actions(self, action: torch.Tensor) -> None:
@@ -447,9 +466,14 @@ class MultiRobotGridEnv(EnvBase):
         """
 
     # ------------------------------------------------------------------ lean path (trainer)
-    def step_tensors(self, action: torch.Tensor) -> Transition:
-        """One joint step without tensordicts; see the module docstring."""
-        return self._transition(action)
+    def step_tensors(self, action: torch.Tensor, positions: bool = True) -> Transition:
+        """One joint step without tensordicts; see the module docstring.
+
+        ``positions=False`` leaves the transition's ``next_position`` None: the trainer asks
+        for the robots' coordinates only when its loss reads them (a dynamic correlation
+        matrix), because a task may have to compute them (the moving target keeps cells).
+        """
+        return self._transition(action, positions)
 
     def reset_finished(self, done: torch.Tensor) -> None:
         """Partial reset of the environments where ``done [B]`` is True, without a sync.
@@ -477,8 +501,9 @@ class MultiRobotGridEnv(EnvBase):
 
     @property
     def state(self) -> State:
-        """The current state tensors (read-only view; do not modify)."""
-        return self._state
+        """The current state tensors, with the robots' ``"position"`` ``[B, n, 2]`` (read-only:
+        do not modify; see :meth:`_readable`)."""
+        return None if self._state is None else self._readable(self._state)
 
     # ------------------------------------------------------------------ pictures
     def render(self, env_index: int = 0) -> str | np.ndarray | None:
@@ -501,7 +526,7 @@ class MultiRobotGridEnv(EnvBase):
         :meth:`_robot_status`), the step, and the task's part (:meth:`_scene_parts`)."""
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset() before render()")
-        state = self._state
+        state = self._readable(self._state)
         cells = state["position"][env_index].tolist()  # [n][2]
         status = self._robot_status(state, env_index)
         return Scene(
@@ -525,7 +550,7 @@ class MultiRobotGridEnv(EnvBase):
 
     # ------------------------------------------------------------------ TorchRL overrides
     def _observation_td(self) -> TensorDict:
-        state = self._state
+        state = self._readable(self._state)
         agents = TensorDict(
             {
                 "observation": self._current_observation(),
@@ -556,7 +581,7 @@ class MultiRobotGridEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        t = self._transition(tensordict.get(("agents", "action")))
+        t = self._transition(tensordict.get(("agents", "action")), positions=False)
         out = self._observation_td()
         out.set(("agents", "reward"), t.reward.unsqueeze(-1))
         out.set("terminated", t.terminated.unsqueeze(-1))
@@ -598,6 +623,8 @@ class MultiRobotGridEnv(EnvBase):
     def set_env_state(self, saved: dict) -> None:
         """Restores :meth:`get_env_state`'s output."""
         state = saved["state"]
-        self._state = None if state is None else {k: v.to(self.device) for k, v in state.items()}
+        if state is not None:
+            state = self._internal({k: v.to(self.device) for k, v in state.items()})
+        self._state = state
         self._obs = None if state is None else self._encode(self._state)
         self.rng.set_state(saved["rng"])

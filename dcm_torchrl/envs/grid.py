@@ -72,9 +72,11 @@ class MoveLookup:
     on this CPU the move alone goes from 1.2 ms to 0.5 ms). Built by :func:`move` itself, it
     cannot disagree with it about any cell.
 
-    :meth:`key` names an entry; the tables :attr:`next_position` ``[2 C K, 2]``,
-    :attr:`next_cell` ``[2 C K]`` and :attr:`blocked` ``[2 C K]`` are read at it (a task may
-    build its own tables of the same keys, such as each entry's reward). The second half of
+    :meth:`key` names an entry, of a flat cell and a move; the tables :attr:`next_position`
+    ``[2 C K, 2]``, :attr:`next_cell` ``[2 C K]`` and :attr:`blocked` ``[2 C K]`` are read at
+    it (a task may build its own tables of the same keys, such as each entry's reward). A task
+    that keeps its entities as flat cells (the moving target) never needs their coordinates
+    to move them. The second half of
     each table is for **frozen** entities (a robot holding the target): every move stays and
     none is blocked, so that freezing costs no pass of its own.
     """
@@ -97,22 +99,20 @@ class MoveLookup:
         self.next_cell = cell_index(self.next_position, width)  # [2 C K]
 
     def key(
-        self, position: torch.Tensor, action: torch.Tensor, frozen: torch.Tensor | None = None
+        self, cell: torch.Tensor, action: torch.Tensor, frozen: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """The entry ``[*B]`` of ``position [*B, 2]`` (on the grid) moving by ``action [*B]``,
-        of the frozen half where ``frozen [*B]`` is True."""
-        K = self.n_moves
-        key = position[..., 0] * (self.width * K)  # [*B]
-        key.add_(position[..., 1], alpha=K).add_(action)
+        """The entry ``[*B]`` of flat cell ``cell [*B]`` (see :func:`cell_index`) moving by
+        ``action [*B]``, of the frozen half where ``frozen [*B]`` is True."""
+        key = torch.add(action, cell, alpha=self.n_moves)  # [*B]
         if frozen is not None:
-            key.add_(frozen, alpha=self.n_cells * K)
+            key.add_(frozen, alpha=self.n_cells * self.n_moves)
         return key
 
     def __call__(
         self, position: torch.Tensor, action: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``move(position, action, ...)``: ``(new_position [*B, 2], blocked [*B])``."""
-        key = self.key(position, action)
+        key = self.key(cell_index(position, self.width), action)
         return take_rows(self.next_position, key), take_rows(self.blocked, key)
 
 

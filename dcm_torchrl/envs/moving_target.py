@@ -71,6 +71,13 @@ class MovingTargetEnv(MultiRobotGridEnv):
     Keys: those of :class:`~dcm_torchrl.envs.base.MultiRobotGridEnv`, with ``waiting`` meaning
     "holds the target", plus ``"target_position"`` ``[B, 2]`` int64.
 
+    Inside, the robots and the target are **flat cells** (``"cell"`` ``[B, n]``,
+    ``"target_cell"`` ``[B]``, ``row * G + col``): a step moves them, and an observation is
+    read, with one gather each from tables built once (:class:`~dcm_torchrl.envs.grid.
+    MoveLookup`, :attr:`observation_table`), and no coordinates are computed. :attr:`state`
+    and the tensordicts add ``"position"`` ``[B, n, 2]`` and ``"target"`` ``[B, 2]``;
+    :meth:`set_env_state` takes either form (docs/performance.md, eighth round).
+
     Pictures (``render_mode="ansi"`` or ``"rgb_array"``): the target ``T`` (a red bullseye),
     the robots by id, the ones that hold it marked ``holds``.
 
@@ -115,6 +122,15 @@ class MovingTargetEnv(MultiRobotGridEnv):
         self.move_lookup = lookup = grid.MoveLookup(grid_size, grid_size, self.move_table)
         self.move_reward = torch.where(lookup.blocked, self.bump_reward, self.step_reward)
         self.move_reward[lookup.n_cells * lookup.n_moves :] = 0.0  # [2 C K] float32
+        C, dev = grid_size * grid_size, self.device
+        self.cell_position = grid.cell_position(torch.arange(C, device=dev), grid_size)  # [C, 2]
+        # Every observation by (holding, target's cell, robot's cell): _observe's one gather.
+        target = torch.arange(C, device=dev).repeat_interleave(C)  # [C C] target-major
+        robot = torch.arange(C, device=dev).repeat(C)  # [C C]
+        searching = self._observe_cells(target.unsqueeze(-1), robot.unsqueeze(-1)).squeeze(-1)
+        self.observation_table = torch.cat(
+            (searching, torch.full_like(searching, self.holding_state))
+        )  # [2 C C] int64
 
     @classmethod
     def count_states(cls, config: MovingTargetConfig) -> int:
@@ -141,6 +157,22 @@ class MovingTargetEnv(MultiRobotGridEnv):
     def _extra_observations(self, state: State) -> dict[str, torch.Tensor]:
         return {"target_position": state["target"]}
 
+    def _readable(self, state: State) -> State:
+        return {
+            **state,
+            "position": take_rows(self.cell_position, state["cell"]),  # [B, n, 2]
+            "target": take_rows(self.cell_position, state["target_cell"]),  # [B, 2]
+        }
+
+    def _internal(self, state: State) -> State:
+        state = dict(state)
+        if "cell" not in state:  # a state given by coordinates (hand-made, older checkpoints)
+            state["cell"] = grid.cell_index(state["position"], self.grid_size)  # [B, n]
+            state["target_cell"] = grid.cell_index(state["target"], self.grid_size)  # [B]
+        state.pop("position", None)
+        state.pop("target", None)
+        return state
+
     def _scene_parts(self, state: State, env_index: int) -> dict:
         row, col = state["target"][env_index].tolist()
         return {"items": (SceneItem("target", "T", (row, col), shape="bullseye"),)}
@@ -153,28 +185,25 @@ class MovingTargetEnv(MultiRobotGridEnv):
         robots = (bits[:, 1:] * (C - 1)) >> 32  # [B, n] uniform over the other cells
         robots = robots + (robots >= target.unsqueeze(-1)).long()  # skip the target's cell
         return {
-            "position": grid.cell_position(robots, self.grid_size),  # [B, n, 2]
-            "target": grid.cell_position(target, self.grid_size),  # [B, 2]
+            "cell": robots,  # [B, n]
+            "target_cell": target,  # [B]
             "waiting": torch.zeros(B, n, dtype=torch.bool, device=dev),  # [B, n] holding
         }
 
     def _advance(self, state: State, action: torch.Tensor):
-        position, target, holding = state["position"], state["target"], state["waiting"]
+        cell, target, holding = state["cell"], state["target_cell"], state["waiting"]
 
         # 1. searching robots move; holders stay put and earn nothing (the lookup's frozen
-        # half: no pass of their own). A flat key and one gather per output, not coordinate
-        # arithmetic on [B, n, 2] (docs/performance.md).
+        # half: no pass of their own). A key and one gather per output (docs/performance.md).
         lookup = self.move_lookup
         if not host_read_is_free(self.device):  # unchecked (base._check_actions): stay inside
             action = action.clamp(0, lookup.n_moves - 1)  # the cell's own entries (4+: stay)
-        key = lookup.key(position, action, frozen=holding)  # [B, n]
-        position = take_rows(lookup.next_position, key)  # [B, n, 2]
+        key = lookup.key(cell, action, frozen=holding)  # [B, n]
         cell = take_rows(lookup.next_cell, key)  # [B, n]
         reward = take_rows(self.move_reward, key)  # [B, n] step, bump or 0
 
         # 2. robots that stepped onto the target grab it.
-        target_cell = grid.cell_index(target, self.grid_size)  # [B]
-        grabbed = (cell == target_cell.unsqueeze(-1)) & ~holding  # [B, n]
+        grabbed = (cell == target.unsqueeze(-1)) & ~holding  # [B, n]
         holding = holding | grabbed
 
         # 3. an unheld target moves (a held one is frozen); searching robots on its new cell
@@ -182,15 +211,15 @@ class MovingTargetEnv(MultiRobotGridEnv):
         if self.target_moves:
             target_move = self.rng.randint(grid.N_MOVES + 1, (), self.STREAM_TARGET_MOVE)  # [B]
             target_key = lookup.key(target, target_move, frozen=holding.any(-1))  # [B]
-            target = take_rows(lookup.next_position, target_key)  # [B, 2]
-            target_cell = take_rows(lookup.next_cell, target_key)  # [B]
-            caught = (cell == target_cell.unsqueeze(-1)) & ~holding  # [B, n]
+            target = take_rows(lookup.next_cell, target_key)  # [B]
+            caught = (cell == target.unsqueeze(-1)) & ~holding  # [B, n]
             grabbed = grabbed | caught
             holding = holding | caught
 
         reward = reward + self.grab_reward * grabbed
-        terminated = holding.all(-1)  # [B] capture
-        return {"position": position, "target": target, "waiting": holding}, reward, terminated
+        # [B] capture; not holding.all(-1), which reduces a bool [B, n] 2-3x slower than any
+        terminated = ~(~holding).any(-1)
+        return {"cell": cell, "target_cell": target, "waiting": holding}, reward, terminated
 
     def reference_values(self, run: int = 0) -> torch.Tensor:
         """A hand-coded chaser as a fixed Q table ``[S, A]``: 1 for good moves, 0 otherwise.
@@ -224,6 +253,7 @@ class MovingTargetEnv(MultiRobotGridEnv):
         return torch.tensor([0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0]), torch.ones(7)
 
     def _features(self, state: State) -> torch.Tensor:
+        state = self._readable(state)
         position, target, holding = state["position"], state["target"], state["waiting"]
         scale = 1.0 / (self.grid_size - 1)
         offset = target.unsqueeze(1) - position  # [B, n, 2]
@@ -236,15 +266,20 @@ class MovingTargetEnv(MultiRobotGridEnv):
         return torch.cat((coords, holding.unsqueeze(-1)), -1).float()  # [B, n, F]
 
     def _observe(self, state: State) -> torch.Tensor:
-        position, target, holding = state["position"], state["target"], state["waiting"]
+        C = self.grid_size**2
+        key = torch.add(state["cell"], state["target_cell"].unsqueeze(-1), alpha=C)  # [B, n]
+        key.add_(state["waiting"], alpha=C * C)
+        return take_rows(self.observation_table, key)  # [B, n]
+
+    def _observe_cells(self, target: torch.Tensor, robot: torch.Tensor) -> torch.Tensor:
+        """A searching robot's local state ``[B, n]`` from the flat cells of the target
+        ``[B, 1]`` and the robot ``[B, n]``: :attr:`observation_table` is built from it."""
         G = self.grid_size
-        if self.observation_mode == "relative":
-            # (d_row + G - 1) * (2G - 1) + d_col + G - 1, per coordinate on [B, n] (see
-            # grid.same_cell: a broadcast last dim of 2 is the slow way on a CPU)
-            d_row = target[:, 0:1] - position[..., 0]  # [B, n]
-            d_col = target[:, 1:2] - position[..., 1]  # [B, n]
-            index = d_row.mul_(2 * G - 1).add_(d_col).add_((G - 1) * (2 * G))
-        else:
-            own = grid.cell_index(position, G)  # [B, n]
-            index = own * (G * G) + grid.cell_index(target, G).unsqueeze(-1)
-        return torch.where(holding, self.holding_state, index)  # [B, n]
+        if self.observation_mode == "absolute":
+            return robot * (G * G) + target  # (own cell, target cell)
+        # the offset: (d_row + G - 1) * (2G - 1) + d_col + G - 1
+        d_row = torch.div(target, G, rounding_mode="floor") - torch.div(
+            robot, G, rounding_mode="floor"
+        )
+        d_col = target % G - robot % G
+        return (d_row + G - 1) * (2 * G - 1) + d_col + G - 1

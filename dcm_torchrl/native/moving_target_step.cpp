@@ -58,18 +58,17 @@ inline float uniform(uint32_t b) {  // CounterRNG.uniform: ((bits >> 8) + 0.5) /
 // The step's tensors and numbers, filled by dcm_torchrl/native/step.py (its _Step mirrors it).
 struct Step {
   // sizes
-  int64_t B, n, A, E, S, C, G, K, target_choices, max_steps, holding_state;
+  int64_t B, n, A, E, S, C, K, target_choices, max_steps;
   // environment state, updated in place
-  int64_t* position;    // [B, n, 2]
-  int64_t* target;      // [B, 2]
+  int64_t* cell;         // [B, n] flat cells, row * G + col
+  int64_t* target_cell;  // [B]
   bool* waiting;        // [B, n] holds the target
   int64_t* step_count;  // [B]
   int64_t* obs;         // [B, n] the cached observation of the current state
   // the environment's tables (built by its own code)
-  const int64_t* next_position;  // [2 C K, 2] grid.MoveLookup
-  const int64_t* next_cell;      // [2 C K]
-  const float* move_reward;      // [2 C K]
-  int64_t absolute;              // the observation: 0 relative, 1 absolute
+  const int64_t* next_cell;          // [2 C K] grid.MoveLookup
+  const float* move_reward;          // [2 C K]
+  const int64_t* observation_table;  // [2 C C] by (holding, target's cell, robot's cell)
   float grab_reward;
   int64_t target_moves;
   // random streams: keys [B], salts of (counter, stream) made on the host
@@ -139,26 +138,22 @@ static inline void add_update_stats(const Step& s, int64_t k, float share, float
   s.dq[2 * s.dq_stride + k] += share;
 }
 
-// MovingTargetEnv._observe of a searching robot at (row, col) = robot and the target at target:
-// relative, the offset (d_row + G - 1) (2G - 1) + d_col + G - 1; absolute, own cell * G^2 +
-// the target's cell (tests/test_native.py holds both to the env's own).
-static inline int64_t observe(const Step& s, const int64_t* target, const int64_t* robot) {
-  const int64_t G = s.G;
-  if (s.absolute) return (robot[0] * G + robot[1]) * (G * G) + target[0] * G + target[1];
-  return (target[0] - robot[0]) * (2 * G - 1) + (target[1] - robot[1]) + (G - 1) * (2 * G);
+// MovingTargetEnv._observe: the env's own table at (holding, target's cell, robot's cell).
+static inline int64_t observe(const Step& s, bool holding, int64_t target, int64_t robot) {
+  return s.observation_table[((holding ? s.C : 0) + target) * s.C + robot];
 }
 
 // One environment's step; N > 0: the team size known at compile time (its loops unrolled).
 template <int64_t N>
 static void step_env(const Step& s, int64_t b, float* counts) {
-  const int64_t n = N > 0 ? N : s.n, A = s.A, K = s.K, C = s.C, G = s.G;
+  const int64_t n = N > 0 ? N : s.n, A = s.A, K = s.K, C = s.C;
   const int64_t run_row = (b / s.E) * n * s.S;  // first table row of this env's run
-  int64_t* pos = s.position + b * n * 2;
-  int64_t* tgt = s.target + b * 2;
+  int64_t* pos = s.cell + b * n;
+  int64_t* tgt = s.target_cell + b;
   bool* hold = s.waiting + b * n;
   int64_t* ob = s.obs + b * n;
   float reward[64], value[64], acted[64];
-  int64_t cell[64], action[64];
+  int64_t action[64];
   bool was_holding[64], grabbed[64];
 
   // 1. act: the inverse CDF of the row's partial sums at one uniform per robot.
@@ -170,28 +165,24 @@ static void step_env(const Step& s, int64_t b, float* counts) {
     action[i] = a;
   }
   // 2. searching robots move (the lookup's frozen half keeps holders in place, reward 0).
-  const int64_t target_cell = tgt[0] * G + tgt[1];
+  const int64_t target_cell = *tgt;
   bool any_holding = false;
   for (int64_t i = 0; i < n; ++i) {
     was_holding[i] = hold[i];
-    const int64_t key = pos[2 * i] * (G * K) + pos[2 * i + 1] * K + action[i] + (hold[i] ? C * K : 0);
-    pos[2 * i] = s.next_position[2 * key];
-    pos[2 * i + 1] = s.next_position[2 * key + 1];
-    cell[i] = s.next_cell[key];
+    const int64_t key = pos[i] * K + action[i] + (hold[i] ? C * K : 0);
+    pos[i] = s.next_cell[key];
     reward[i] = s.move_reward[key];
-    grabbed[i] = cell[i] == target_cell && !hold[i];
+    grabbed[i] = pos[i] == target_cell && !hold[i];
     hold[i] = hold[i] || grabbed[i];
     any_holding = any_holding || hold[i];
   }
   // 3. an unheld target moves; robots on its new cell grab it.
   if (s.target_moves) {
     const int64_t move = below(bits(s.env_keys[b], s.move_salt, 0), s.target_choices);
-    const int64_t key = tgt[0] * (G * K) + tgt[1] * K + move + (any_holding ? C * K : 0);
-    tgt[0] = s.next_position[2 * key];
-    tgt[1] = s.next_position[2 * key + 1];
-    const int64_t new_cell = s.next_cell[key];
+    const int64_t key = *tgt * K + move + (any_holding ? C * K : 0);
+    const int64_t new_cell = *tgt = s.next_cell[key];
     for (int64_t i = 0; i < n; ++i) {
-      const bool caught = cell[i] == new_cell && !hold[i];
+      const bool caught = pos[i] == new_cell && !hold[i];
       grabbed[i] = grabbed[i] || caught;
       hold[i] = hold[i] || caught;
     }
@@ -208,7 +199,7 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   // 4. the TD error of every robot: y_i = R_i + gamma (1 - term) sum_j f(i, j) V_j(s'_j).
   int64_t next_ob[64];
   for (int64_t i = 0; i < n; ++i) {
-    next_ob[i] = hold[i] ? s.holding_state : observe(s, tgt, pos + 2 * i);
+    next_ob[i] = observe(s, hold[i], *tgt, pos[i]);
     const int64_t row = run_row + i * s.S + next_ob[i];
     value[i] = s.vmax ? s.vmax[row] : row_max(s.q + row * A, A);
   }
@@ -274,15 +265,13 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   // 6. restart a finished environment (its _spawn: target uniform, robots on other cells).
   if (done) {
     const int64_t t = below(bits(s.env_keys[b], s.spawn_salt, 0), C);
-    tgt[0] = t / G;
-    tgt[1] = t % G;
+    *tgt = t;
     for (int64_t i = 0; i < n; ++i) {
       int64_t r = below(bits(s.env_keys[b], s.spawn_salt, static_cast<uint32_t>(i + 1)), C - 1);
       r += r >= t;
-      pos[2 * i] = r / G;
-      pos[2 * i + 1] = r % G;
+      pos[i] = r;
       hold[i] = false;
-      next_ob[i] = observe(s, tgt, pos + 2 * i);
+      next_ob[i] = observe(s, false, t, r);
     }
     s.step_count[b] = 0;
   }

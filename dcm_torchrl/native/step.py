@@ -34,7 +34,7 @@ from dcm_torchrl.rng import stream_salt
 
 _I64, _F32, _U32 = ctypes.c_int64, ctypes.c_float, ctypes.c_uint32
 _P = ctypes.c_void_p
-STATE_KEYS = ("position", "target", "waiting", "step_count")
+STATE_KEYS = ("cell", "target_cell", "waiting", "step_count")
 FLOAT32_MAX = torch.finfo(torch.float32).max
 
 
@@ -46,11 +46,10 @@ class _Step(ctypes.Structure):
     """The C ``Step`` struct of moving_target_step.cpp, field for field."""
 
     _fields_ = [
-        *_fields(_I64, "B", "n", "A", "E", "S", "C", "G", "K"),
-        *_fields(_I64, "target_choices", "max_steps", "holding_state"),
-        *_fields(_P, "position", "target", "waiting", "step_count", "obs"),
-        *_fields(_P, "next_position", "next_cell", "move_reward"),
-        *_fields(_I64, "absolute"),
+        *_fields(_I64, "B", "n", "A", "E", "S", "C", "K"),
+        *_fields(_I64, "target_choices", "max_steps"),
+        *_fields(_P, "cell", "target_cell", "waiting", "step_count", "obs"),
+        *_fields(_P, "next_cell", "move_reward", "observation_table"),
         *_fields(_F32, "grab_reward"),
         *_fields(_I64, "target_moves"),
         *_fields(_P, "env_keys", "policy_keys"),
@@ -168,9 +167,9 @@ class NativeStep:
         C, lookup = G * G, env.move_lookup
         loss, table = learner.loss, learner.q_table
         self._tables = {
-            "next_position": lookup.next_position.contiguous(),
             "next_cell": lookup.next_cell.contiguous(),
             "move_reward": env.move_reward.to(torch.float32).contiguous(),
+            "observation_table": env.observation_table.contiguous(),
         }
         empty = torch.empty
         slots = self.library.dcm_native_threads()  # one count scratch per thread
@@ -188,15 +187,10 @@ class NativeStep:
         form = loss.correlation.form
         s = self._struct = _Step()
         s.B, s.n, s.A, s.E, s.S = B, n, table.n_actions, B // table.n_runs, table.n_states
-        s.C, s.G, s.K, s.count_slots = C, G, lookup.n_moves, slots
+        s.C, s.K, s.count_slots = C, lookup.n_moves, slots
         # the target's move: one of grid.N_MOVES + 1 (stay included), as MovingTargetEnv draws
-        s.target_choices, s.max_steps, s.holding_state = (
-            grid.N_MOVES + 1,
-            env.max_steps,
-            env.holding_state,
-        )
+        s.target_choices, s.max_steps = grid.N_MOVES + 1, env.max_steps
         s.grab_reward, s.target_moves = env.grab_reward, int(env.target_moves)
-        s.absolute = int(env.observation_mode == "absolute")
         s.mix_a, s.mix_b, s.mix_kind = float(form[0]), float(form[1]), _mix_kind(form)
         s.waiting_mode = WAITING_MODES.index(loss.waiting)  # the C++'s 0, 1, 2
         s.waiting_reward = loss.waiting_reward
@@ -249,8 +243,8 @@ class NativeStep:
         s.spawn_salt = stream_salt(env_clock + 1, env.STREAM_SPAWN)  # restarts: after advance
         s.policy_salt = stream_salt(policy_clock, 0)
         for name, tensor in (
-            ("position", state["position"]),
-            ("target", state["target"]),
+            ("cell", state["cell"]),
+            ("target_cell", state["target_cell"]),
             ("waiting", state["waiting"]),
             ("step_count", state["step_count"]),
             ("obs", env._obs),

@@ -118,6 +118,13 @@ class MultiRobotTDLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    @property
+    def reads_positions(self) -> bool:
+        """Whether :meth:`td_error` reads ``next_position``; a formula that does not say may
+        (a subclass that never does says False, and the trainer's env then computes no
+        coordinates for it)."""
+        return True
+
     # ------------------------------------------------------------------ the formula
     def _waiting_rules(self, reward: torch.Tensor, waiting: torch.Tensor):
         """``(reward, acting, update)`` after applying the waiting mode, all ``[B, n]``."""

@@ -110,6 +110,8 @@ def mix(f: torch.Tensor, x: torch.Tensor, form: tuple[float, float] | None = Non
 class StaticCorrelation(nn.Module):
     """A fixed row-stochastic matrix, kept as a buffer (saved with the learner's state)."""
 
+    reads_positions = False  # f does not depend on where the robots are
+
     def __init__(self, matrix: torch.Tensor):
         super().__init__()
         self.register_buffer("matrix", check_row_stochastic(matrix.float()))
@@ -137,6 +139,8 @@ class RunCorrelation(nn.Module):
     is ``a I + b 11^T``, ``form`` is ``(a [B, 1], b [B, 1])``, the per-row fast path of
     :func:`mix` (so DCM's uniform ``f`` and IQL's ``I`` share a batch at ``O(n)`` a robot).
     """
+
+    reads_positions = False
 
     def __init__(self, matrices: torch.Tensor, rows_per_run: int):
         super().__init__()
@@ -182,6 +186,7 @@ class NeighborCorrelation(nn.Module):
     """
 
     form = None  # no fixed structure: applied as a matrix product
+    reads_positions = True  # recomputed from the positions after every step
 
     def __init__(self, n_agents: int, radius: float):
         super().__init__()

@@ -55,6 +55,11 @@ class DCMLoss(MultiRobotTDLoss):
         super().__init__(q_network, **kwargs)
         self.correlation = correlation
 
+    @property
+    def reads_positions(self) -> bool:
+        """Only a dynamic ``f`` (``neighbors``) reads the robots' positions."""
+        return getattr(self.correlation, "reads_positions", True)
+
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
         f = self.correlation(next_position)  # f(i, j)     [n, n], or [B, n, n] when dynamic

@@ -143,7 +143,7 @@ class TabularQUpdate:
         """
         flat_table = self.table.table.data.view(-1)  # [R * n * S * A]
         rows = self.table.rows(t.observation)  # [B, n]
-        index = rows * self.table.n_actions + t.action  # [B, n]
+        index = torch.add(t.action, rows, alpha=self.table.n_actions)  # [B, n] one pass
         q_taken = take_rows(flat_table, index)  # [B, n]
         next_q = self._next_values(t.next_observation)  # [B, n, A] or V_j as [B, n, 1]
         delta, update = self.loss.td_error(
@@ -203,7 +203,7 @@ def _scatter_mean(
         mean_delta = take_rows(sums, index)  # [N] the mean TD error of each sample's entry
         _clear(sums, index)
     rate = _rate(mean_delta, delta, alpha, beta)
-    flat_table.index_add_(0, index, rate * delta * share)
+    flat_table.index_add_(0, index, torch.mul(delta, rate).mul_(share))  # rate delta share
     # Each entry's dQ is rate * mean(delta) over its samples; weighting samples by `share`
     # (1/count) counts every distinct entry once in the statistics.
     return take_rows(flat_table, index) - q_old, share

@@ -37,6 +37,7 @@ class VDNLoss(MultiRobotTDLoss):
     """
 
     bootstraps_on_max = True  # the target is built from V_j = max_a Q_j(s'_j, a) alone
+    reads_positions = False  # the team's sum needs no positions
 
     def td_error(self, q_taken, next_q, reward, terminated, waiting, next_position=None):
         reward, acting, update = self._waiting_rules(reward, waiting)
