@@ -48,6 +48,7 @@ from dcm_torchrl.grid import (
     grid_dirs,
     point_algo,
 )
+from dcm_torchrl.heap import keep_freed_memory
 from dcm_torchrl.io import write_text
 from dcm_torchrl.logging import ScalarWriter, final_metrics, run_hparams
 from dcm_torchrl.memory import check_fits
@@ -87,6 +88,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig):
         check_fits(cfg)  # before anything is allocated: a size error names the sizes
+        keep_freed_memory()  # glibc: a step's freed tensors stay for the next (dcm_torchrl.heap)
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
         # A grid (grid.*): `runs` seeds of each point, point-major; else one point, cfg's own.

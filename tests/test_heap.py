@@ -1,0 +1,55 @@
+"""The heap setup of a training process (dcm_torchrl.heap): freed tensors stay for the next step."""
+
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+
+import pytest
+
+GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
+
+# Training steps at B = 16384, n = 8 (several MB of temporaries each); prints whether the
+# Trainer set the thresholds and the minor page faults of 30 steps after 10 warm-up steps.
+STEPS = """
+import resource, torch
+from dcm_torchrl import heap
+from dcm_torchrl.benchmark.harness import train_config
+from dcm_torchrl.trainer import Trainer
+trainer = Trainer(train_config("moving_target", 16384, 8, torch.device("cpu")))
+for _ in range(10):
+    trainer.train_step()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(30):
+    trainer.train_step()
+print(heap.keep_freed_memory(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def _run(**env) -> tuple[str, int]:
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    kept, faults = subprocess.run(
+        [sys.executable, "-c", STEPS],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**environ, **env},
+    ).stdout.split()
+    return kept, int(faults)
+
+
+@pytest.mark.skipif(not GLIBC, reason="the thresholds are glibc's")
+def test_a_training_step_reuses_the_memory_the_last_one_freed():
+    """With glibc's defaults such a step faulted 80-1000 pages back in (docs/performance.md);
+    with the Trainer's setting the steps after the first few fault (almost) none."""
+    kept, faults = _run()
+    assert kept == "True"
+    assert faults < 3 * 30
+
+
+@pytest.mark.skipif(not GLIBC, reason="the thresholds are glibc's")
+def test_a_users_own_malloc_settings_are_left_alone():
+    kept, _ = _run(MALLOC_TOP_PAD_="1048576")
+    assert kept == "False"
