@@ -87,8 +87,11 @@ class TrainingMetrics:
         share, dq = update_stats["share"], update_stats["dq"]  # [B, n]
         weighted = share * dq  # [B, n]; share >= 0, so |share * dq| = share * |dq| exactly
         per_sample = (weighted, weighted.abs(), share)
-        for i, x in enumerate(per_sample):  # in place, no [3, B, n] temporary
-            self._dq[i, 0] += x
+        if torch.compiler.is_compiling():  # one add: inductor fuses the stack away
+            self._dq[:, 0] += torch.stack(per_sample)  # [3, B, n]
+        else:  # in place, no [3, B, n] temporary (three in-place adds compile to a select chain)
+            for i, x in enumerate(per_sample):
+                self._dq[i, 0] += x
         if self.phase_names:
             in_phase = phase == self._groups.view(-1, 1, 1)  # [P, B, n]
             self._dq[:, 1:] += torch.stack(per_sample).unsqueeze(1) * in_phase  # [3, P, B, n]
