@@ -230,9 +230,9 @@ class NativeStep:
         # What depends only on a row, once per table row when the batch has more samples than
         # the table has rows (TabularLearner.act's rule), else once per sample's row.
         table = learner.q_table.flat_rows().detach()  # [R n S, A]
-        rows = learner.q_table.rows(env._obs)  # [B, n]
-        per_row = learner.q_table.has_fewer_rows_than(rows)
-        cum = learner.policy.cumulative_rows(table if per_row else take_rows(table, rows))
+        per_row = learner.q_table.has_fewer_rows_than(env._obs)  # (only its size is read)
+        rows = table if per_row else take_rows(table, learner.q_table.rows(env._obs))
+        cum = learner.policy.cumulative_rows(rows)
         cum = cum.contiguous()  # held until the call returns, as every tensor passed
         vmax = table.amax(-1) if per_row else None  # [R n S]; else each row's max in the C++
         s.cum_per_sample = int(not per_row)
