@@ -301,3 +301,22 @@ def test_a_transition_without_positions_is_the_same_transition():
     without = env.step_tensors(action, positions=False)
     assert without.next_position is None
     assert all(torch.equal(x, y) for x, y in zip(with_positions[:-1], without[:-1], strict=True))
+
+
+@pytest.mark.parametrize("observation", ["relative", "absolute"])
+def test_the_observation_table_is_the_formula(observation):
+    """A grid over ``OBSERVATION_TABLE_CELLS`` computes its observations instead of tabling
+    them: both ways give the same index for every state (here on one small grid)."""
+    env = MovingTargetEnv(n_robots=3, num_envs=64, grid_size=5, observation=observation, seed=1)
+    env.reset()
+    acts = torch.randint(0, 4, (20, 64, 3), generator=torch.Generator().manual_seed(2))
+    for k in range(20):
+        t = env.step_tensors(acts[k])
+        table = env.observation_table
+        env.observation_table = None
+        assert torch.equal(env._observe(env._state), t.next_observation)
+        env.observation_table = table
+        env.reset_finished(t.terminated | t.truncated)
+    big = MovingTargetEnv(n_robots=2, num_envs=2, grid_size=33, seed=0)
+    assert big.observation_table is None
+    check_env_specs(big)

@@ -115,6 +115,7 @@ def test_a_native_run_resumes_bitwise(tmp_path):
         (["q=mlp", "q.learning_starts=10", "q.batch_size=8"], "index observations"),
         (["algo=reference"], "tabular update"),
         (["robots=5"], "robots=5 takes another order"),  # ATen adds 5 in 4 lanes, then the 5th
+        (["env.grid_size=33"], "observation table"),  # 1089 cells: computed, not tabled
     ],
 )
 def test_what_the_native_step_does_not_cover_trains_on_the_torch_step(overrides, reason):

@@ -90,6 +90,11 @@ class MovingTargetEnv(MultiRobotGridEnv):
         torch.Size([4, 3, 2, 1])
     """
 
+    #: The most cells a grid may have for its observations to be tabled (:attr:`observation_table`
+    #: holds ``2 C^2`` entries: 16 MiB at 1024 cells, a 32 x 32 grid); a larger grid computes
+    #: them, which is slower but needs no memory.
+    OBSERVATION_TABLE_CELLS = 1024
+
     success_name = "captures"
     reference_name = "the chaser"
     waiting_status = "holds"
@@ -125,12 +130,13 @@ class MovingTargetEnv(MultiRobotGridEnv):
         C, dev = grid_size * grid_size, self.device
         self.cell_position = grid.cell_position(torch.arange(C, device=dev), grid_size)  # [C, 2]
         # Every observation by (holding, target's cell, robot's cell): _observe's one gather.
-        target = torch.arange(C, device=dev).repeat_interleave(C)  # [C C] target-major
-        robot = torch.arange(C, device=dev).repeat(C)  # [C C]
-        searching = self._observe_cells(target.unsqueeze(-1), robot.unsqueeze(-1)).squeeze(-1)
-        self.observation_table = torch.cat(
-            (searching, torch.full_like(searching, self.holding_state))
-        )  # [2 C C] int64
+        self.observation_table = None
+        if C <= self.OBSERVATION_TABLE_CELLS:
+            target = torch.arange(C, device=dev).repeat_interleave(C)  # [C C] target-major
+            robot = torch.arange(C, device=dev).repeat(C)  # [C C]
+            searching = self._observe_cells(target, robot)  # [C C]
+            holding = torch.full_like(searching, self.holding_state)
+            self.observation_table = torch.cat((searching, holding))  # [2 C C] int64
 
     @classmethod
     def count_states(cls, config: MovingTargetConfig) -> int:
@@ -266,14 +272,19 @@ class MovingTargetEnv(MultiRobotGridEnv):
         return torch.cat((coords, holding.unsqueeze(-1)), -1).float()  # [B, n, F]
 
     def _observe(self, state: State) -> torch.Tensor:
+        cell, target, holding = state["cell"], state["target_cell"], state["waiting"]
+        if self.observation_table is None:  # a grid too large to table
+            index = self._observe_cells(target.unsqueeze(-1), cell)  # [B, n]
+            return torch.where(holding, self.holding_state, index)
         C = self.grid_size**2
-        key = torch.add(state["cell"], state["target_cell"].unsqueeze(-1), alpha=C)  # [B, n]
-        key.add_(state["waiting"], alpha=C * C)
+        key = torch.add(cell, target.unsqueeze(-1), alpha=C)  # [B, n]
+        key.add_(holding, alpha=C * C)
         return take_rows(self.observation_table, key)  # [B, n]
 
     def _observe_cells(self, target: torch.Tensor, robot: torch.Tensor) -> torch.Tensor:
-        """A searching robot's local state ``[B, n]`` from the flat cells of the target
-        ``[B, 1]`` and the robot ``[B, n]``: :attr:`observation_table` is built from it."""
+        """A searching robot's local state from the flat cells of the target and the robot
+        (broadcastable, e.g. ``[B, 1]`` and ``[B, n]``): :attr:`observation_table` is built
+        from it."""
         G = self.grid_size
         if self.observation_mode == "absolute":
             return robot * (G * G) + target  # (own cell, target cell)
