@@ -55,12 +55,8 @@ def tensordict_from_transition(t: Transition, keys) -> TensorDict:
         device=t.observation.device,
     )
     if t.next_position is not None:  # asked for only where the loss reads it
-        td.set(("next", *_as_tuple(keys.position)), t.next_position)
+        td.set(("next", keys.position), t.next_position)
     return td
-
-
-def _as_tuple(key) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
 
 
 def transition_from_tensordict(batch: TensorDictBase, keys) -> Transition:
