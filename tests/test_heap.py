@@ -12,7 +12,9 @@ import pytest
 GLIBC = sys.platform.startswith("linux") and platform.libc_ver()[0] == "glibc"
 
 # Training steps at B = 16384, n = 8 (several MB of temporaries each); prints whether the
-# Trainer set the thresholds and the minor page faults of 30 steps after 10 warm-up steps.
+# Trainer set the thresholds and the fewest minor page faults of 6 windows of 5 steps, after
+# 10 warm-up steps. The fewest: the heap still grows now and then (a new peak faults its new
+# pages once), but a window without growth faults nothing when freed memory is kept.
 STEPS = """
 import resource, torch
 from dcm_torchrl import heap
@@ -21,10 +23,13 @@ from dcm_torchrl.trainer import Trainer
 trainer = Trainer(train_config("moving_target", 16384, 8, torch.device("cpu")))
 for _ in range(10):
     trainer.train_step()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(30):
-    trainer.train_step()
-print(heap.keep_freed_memory(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+windows = []
+for _ in range(6):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(5):
+        trainer.train_step()
+    windows.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(heap.keep_freed_memory(), min(windows))
 """
 
 
@@ -43,10 +48,10 @@ def _run(**env) -> tuple[str, int]:
 @pytest.mark.skipif(not GLIBC, reason="the thresholds are glibc's")
 def test_a_training_step_reuses_the_memory_the_last_one_freed():
     """With glibc's defaults such a step faulted 80-1000 pages back in (docs/performance.md);
-    with the Trainer's setting the steps after the first few fault (almost) none."""
+    with the Trainer's setting, five steps in a row fault (almost) none."""
     kept, faults = _run()
     assert kept == "True"
-    assert faults < 3 * 30
+    assert faults < 5 * 3
 
 
 @pytest.mark.skipif(not GLIBC, reason="the thresholds are glibc's")
