@@ -33,8 +33,12 @@ import torch
 from dcm_torchrl.errors import Refused
 from dcm_torchrl.io import save_torch, write_text
 
-#: Bumped whenever the layout of a checkpoint changes; an older one is refused by this number.
-FORMAT = 1
+#: Bumped whenever the layout of a checkpoint changes; one this version cannot read is refused
+#: by its number. 2: the moving target's state is flat cells (format 1 held coordinates, which
+#: its ``set_env_state`` still converts), so a package that reads only 1 refuses a 2 by name
+#: instead of failing at the first step.
+FORMAT = 2
+READABLE_FORMATS = (1, 2)
 PACKAGE = "dcm_torchrl"
 CHECKPOINTS = "checkpoints"
 _NAME = re.compile(r"step_(\d+)\.pt")
@@ -114,10 +118,10 @@ def load(path: str | Path) -> dict:
             f"{path} is not a {PACKAGE} checkpoint (a run's checkpoints are "
             f"<run dir>/{CHECKPOINTS}/step_<N>.pt; qtable.pt holds only the final tables)"
         )
-    if payload.get("format") != FORMAT:
+    if payload.get("format") not in READABLE_FORMATS:
         raise CheckpointError(
             f"checkpoint {path} has format {payload.get('format')}, this version of {PACKAGE} "
-            f"reads format {FORMAT}"
+            f"reads formats {list(READABLE_FORMATS)}"
         )
     payload["path"] = str(path)
     return payload

@@ -102,7 +102,7 @@ class GreedyEvaluator:
 
         def step() -> tuple[torch.Tensor, torch.Tensor]:
             observation = env.state_index() if on_state_index else env.observation()[0]
-            t = env.step_tensors(act(q_values(observation), self.rng), positions=False)
+            t = env.step_tensors(act(q_values(observation), self.rng), with_positions=False)
             self.rng.advance()
             env.reset_finished(t.terminated | t.truncated)
             return t.terminated, t.truncated
@@ -185,7 +185,9 @@ class GreedyEvaluator:
         for _ in range(limit):
             if not playing:
                 break
-            t = env.step_tensors(act(q_values(env.observation()[0]), self.rng), positions=False)
+            t = env.step_tensors(
+                act(q_values(env.observation()[0]), self.rng), with_positions=False
+            )
             self.rng.advance()
             ended = (t.terminated | t.truncated)[indices].tolist()  # [len(indices)]
             for k in playing:

@@ -13,12 +13,14 @@ Setting both thresholds (which also stops glibc adjusting them) keeps the freed 
 heap: no fault a step. The cost is that up to :data:`TRIM_THRESHOLD` of free memory stays
 with the process, which a training process reuses every step anyway.
 
-:func:`keep_freed_memory` does it once per process, from the :class:`~dcm_torchrl.trainer.
-Trainer`'s constructor. It leaves ``malloc`` alone where it is not glibc's, and where the
-user has chosen: any of glibc's own ``MALLOC_TRIM_THRESHOLD_``, ``MALLOC_MMAP_THRESHOLD_``,
-``MALLOC_TOP_PAD_`` set. (Setting the trim threshold alone is the worst case: it freezes the
-mmap threshold at 128 KiB, and every large tensor is a fresh ``mmap``; measured here, 8000+
-faults a step.)
+:func:`keep_freed_memory` does it once per process, from the constructor of a
+:class:`~dcm_torchrl.trainer.Trainer` on a CPU (a GPU's tensors do not come from ``malloc``).
+It leaves ``malloc`` alone where it is not glibc's, where the user has chosen (any of glibc's
+``MALLOC_TRIM_THRESHOLD_``, ``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TOP_PAD_`` set, or a
+``glibc.malloc.`` tunable in ``GLIBC_TUNABLES``), and with ``DCM_TORCHRL_KEEP_HEAP=0`` (the
+package's own off switch, which keeps glibc's defaults). Setting the trim threshold alone is
+the worst case, by the way: it freezes the mmap threshold at 128 KiB, and every large tensor
+is a fresh ``mmap`` (measured here, 8000+ faults a step).
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ TRIM_THRESHOLD = 256 * 2**20
 MMAP_THRESHOLD = 32 * 2**20
 #: The variables by which a user sets glibc's thresholds; any of them set: left alone.
 USER_SETTINGS = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP_PAD_")
+#: ``DCM_TORCHRL_KEEP_HEAP=0``: leave glibc's defaults.
+SWITCH = "DCM_TORCHRL_KEEP_HEAP"
 
 _state: dict[str, bool] = {}
 
@@ -53,7 +57,9 @@ def keep_freed_memory() -> bool:
 def _set_thresholds() -> bool:
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         return False
-    if any(name in os.environ for name in USER_SETTINGS):
+    if os.environ.get(SWITCH, "1") == "0" or any(name in os.environ for name in USER_SETTINGS):
+        return False
+    if "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
         return False
     try:
         mallopt = ctypes.CDLL(None).mallopt
@@ -62,7 +68,7 @@ def _set_thresholds() -> bool:
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
     # mmap first: setting the trim threshold alone would freeze the mmap threshold at its
     # start value (128 KiB), and every large tensor would be a fresh mmap (measured: 8000+
-    # faults a step).
-    return bool(mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
-        mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD)
-    )
+    # faults a step). Either setting stops glibc adjusting both, so one refused is refused.
+    if not mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD):
+        return False
+    return bool(mallopt(M_TRIM_THRESHOLD, TRIM_THRESHOLD))

@@ -203,7 +203,7 @@ class TabularLearner(Learner):
 
     @property
     def reads_positions(self) -> bool:
-        return self.loss is not None and self.loss.reads_positions
+        return self.loss is not None and getattr(self.loss, "reads_positions", True)
 
     def loss_keys(self):
         if self.loss is None:
@@ -345,7 +345,7 @@ class NeuralLearner(Learner):
 
     @property
     def reads_positions(self) -> bool:
-        return self.loss.reads_positions
+        return getattr(self.loss, "reads_positions", True)
 
     def loss_keys(self):
         return self.loss.tensor_keys

@@ -203,9 +203,13 @@ def _network_parts(cfg: TrainConfig, env_class, S: int, A: int, float_bytes: int
     features = None if index else env_class.count_features(cfg.env)
     observation = INDEX_BYTES if index else features * float_bytes  # per robot
     # One transition of one run, as NeuralLearner stores it: observation and next observation,
-    # waiting and next waiting (bool), action and next position (int64, [2]), reward (float),
-    # and per transition terminated, truncated (bool) and the buffer's int64 index.
-    transition = n * (2 * observation + 2 + INDEX_BYTES * 3 + float_bytes) + 2 + INDEX_BYTES
+    # waiting and next waiting (bool), action (int64), the next position (int64, [2]) where the
+    # loss reads it (a dynamic f), reward (float), and per transition terminated, truncated
+    # (bool) and the buffer's int64 index.
+    positions = 2 if getattr(cfg.algo, "correlation", None) == "neighbors" else 0
+    transition = (
+        n * (2 * observation + 2 + INDEX_BYTES * (1 + positions) + float_bytes) + 2 + INDEX_BYTES
+    )
     parts = [
         Part(
             "replay buffer",

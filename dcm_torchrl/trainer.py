@@ -88,9 +88,10 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig):
         check_fits(cfg)  # before anything is allocated: a size error names the sizes
-        keep_freed_memory()  # glibc: a step's freed tensors stay for the next (dcm_torchrl.heap)
         self.cfg = cfg
         self.device = resolve_device(cfg.device)
+        if self.device.type == "cpu":  # glibc: a step's freed tensors stay for the next one
+            keep_freed_memory()  # (dcm_torchrl.heap; DCM_TORCHRL_KEEP_HEAP=0: glibc's defaults)
         # A grid (grid.*): `runs` seeds of each point, point-major; else one point, cfg's own.
         self.points = cfg.points
         self.point_algos = [point_algo(cfg.algo, p) for p in self.points]
@@ -210,7 +211,7 @@ class Trainer:
         """
         observation, _ = self.env.observation()  # [B, n]
         action = self.learner.act(observation)  # [B, n]
-        t = self.env.step_tensors(action, positions=self._transition_positions)
+        t = self.env.step_tensors(action, with_positions=self._transition_positions)
         stats = self.learner.step(t)  # dq, share [B, n]: the lean path of update
         self.metrics.record(t, stats, self.env.phase_of(t.observation))
         self.env.reset_finished(t.terminated | t.truncated)

@@ -27,5 +27,5 @@ class Transition(NamedTuple):
     terminated: torch.Tensor  # [B] bool
     truncated: torch.Tensor  # [B] bool
     # [B, n, 2] int64 after the step; None where the caller asked for none
-    # (step_tensors(positions=False): the trainer, when its loss reads no positions)
+    # (step_tensors(with_positions=False): the trainer, when its loss reads no positions)
     next_position: torch.Tensor | None

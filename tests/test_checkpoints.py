@@ -265,3 +265,32 @@ def test_a_file_that_cannot_be_written_is_named_and_the_others_are_written(tmp_p
         assert (tmp_path / f"seed_{seed}" / "summary.json").exists()
     assert (tmp_path / "seed_2" / "qtable.pt").exists()
     assert not (tmp_path / "seed_1" / "qtable.pt").exists()
+
+
+def test_a_format_1_checkpoint_of_coordinates_resumes_bitwise(tmp_path):
+    """Format 1 held the moving target's state as coordinates (``position``, ``target``);
+    this version keeps flat cells and reads both: such a checkpoint resumes to the same run.
+    A format it does not know is refused by number."""
+    run = tmp_path / "run"
+    Trainer(config(*SHORT, "robots=2", "checkpoint_interval=60")).train(run)
+    path = checkpoint.checkpoints(run)[0]  # step 60
+    payload = torch.load(path, weights_only=True)
+    assert payload["format"] == checkpoint.FORMAT == 2
+    width = 10
+    for env_key in ("env", "eval_env"):  # as version 1 wrote them
+        state = payload[env_key]["state"]
+        cell, target = state.pop("cell"), state.pop("target_cell")
+        state["position"] = torch.stack((cell // width, cell % width), -1)
+        state["target"] = torch.stack((target // width, target % width), -1)
+    payload["format"] = 1
+    torch.save(payload, path)
+    resumed = Trainer.from_checkpoint(path)
+    resumed.train(tmp_path / "resumed")
+    one_go = Trainer(config(*SHORT, "robots=2"))
+    one_go.train(tmp_path / "one_go")
+    a, b = learnt(resumed), learnt(one_go)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    payload["format"] = 99
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match=r"has format 99, .* reads formats \[1, 2\]"):
+        checkpoint.load(path)

@@ -55,6 +55,14 @@ def test_a_training_step_reuses_the_memory_the_last_one_freed():
 
 
 @pytest.mark.skipif(not GLIBC, reason="the thresholds are glibc's")
-def test_a_users_own_malloc_settings_are_left_alone():
-    kept, _ = _run(MALLOC_TOP_PAD_="1048576")
+@pytest.mark.parametrize(
+    "setting",
+    [
+        {"MALLOC_TOP_PAD_": "1048576"},
+        {"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=1048576"},
+        {"DCM_TORCHRL_KEEP_HEAP": "0"},  # the package's own off switch
+    ],
+)
+def test_a_users_own_malloc_settings_are_left_alone(setting):
+    kept, _ = _run(**setting)
     assert kept == "False"

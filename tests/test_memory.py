@@ -26,7 +26,7 @@ def _learner(cfg):
     env.reset()
     observation, _ = env.observation()
     action = learner.policy.sample(learner.action_values(observation))
-    learner.step(env.step_tensors(action))
+    learner.step(env.step_tensors(action, with_positions=learner.reads_positions))  # as trained
     return env, learner
 
 
@@ -70,6 +70,7 @@ def test_the_table_estimate_is_what_the_learner_allocates(overrides):
         ["q=mlp", "env=box_pushing", "algo=iql", "num_envs=4", "q.buffer_size=256"],
         ["q=mlp", "env.encoding=index", "num_envs=4", "q.buffer_size=256"],
         ["q=mlp", "q.share_params=false", "q.depth=1", "robots=3", "num_envs=4"],
+        ["q=mlp", "algo.correlation=neighbors", "num_envs=4", "q.buffer_size=256"],  # positions
     ],
 )
 def test_the_network_estimates_are_what_the_learner_allocates(overrides):

@@ -298,7 +298,7 @@ def test_a_transition_without_positions_is_the_same_transition():
     with_positions = env.step_tensors(action)
     assert torch.equal(with_positions.next_position, env.state["position"])
     env.set_env_state(saved)
-    without = env.step_tensors(action, positions=False)
+    without = env.step_tensors(action, with_positions=False)
     assert without.next_position is None
     assert all(torch.equal(x, y) for x, y in zip(with_positions[:-1], without[:-1], strict=True))
 
@@ -320,3 +320,17 @@ def test_the_observation_table_is_the_formula(observation):
     big = MovingTargetEnv(n_robots=2, num_envs=2, grid_size=33, seed=0)
     assert big.observation_table is None
     check_env_specs(big)
+
+
+def test_cells_and_coordinates_that_disagree_are_refused():
+    env = MovingTargetEnv(n_robots=2, num_envs=3, seed=0)
+    env.reset()
+    state = {k: v.clone() for k, v in env.state.items()}  # cells and coordinates
+    state["position"][0, 0] = (state["position"][0, 0] + 1) % 10  # moved by hand
+    with pytest.raises(ValueError, match="'position' and 'cell' name different cells"):
+        env.set_env_state({"state": state, "rng": env.rng.get_state()})
+    del state["cell"]  # coordinates alone: taken as given
+    env.set_env_state({"state": state, "rng": env.rng.get_state()})
+    assert torch.equal(env.state["position"], state["position"])
+    with pytest.raises(ValueError, match=r"flat cells shaped like the actions \(3, 2\)"):
+        env.move_lookup.key(state["position"], torch.zeros(3, 2, dtype=torch.int64))

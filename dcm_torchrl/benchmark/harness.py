@@ -240,14 +240,16 @@ def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> 
     gen = torch.Generator(device=device)
     gen.manual_seed(1)
     actions = torch.randint(0, env.n_actions, (ACTION_POOL, B, n), generator=gen, device=device)
+    positions = trainer._transition_positions  # as the training step asks
 
     def env_only(i):
-        t = env.step_tensors(actions[i % ACTION_POOL])
+        t = env.step_tensors(actions[i % ACTION_POOL], with_positions=positions)
         env.reset_finished(t.terminated | t.truncated)
 
     def with_action(i):
         observation, _ = env.observation()  # [B, n]
-        t = env.step_tensors(learner.act(observation))  # [B, n] actions, as training takes them
+        action = learner.act(observation)  # [B, n] actions, as training takes them
+        t = env.step_tensors(action, with_positions=positions)
         env.reset_finished(t.terminated | t.truncated)
 
     def train(i):

@@ -366,11 +366,11 @@ class MultiRobotGridEnv(EnvBase):
         state["step_count"] = torch.zeros(size, dtype=torch.int64, device=self.device)
         return state
 
-    def _transition(self, action: torch.Tensor, positions: bool = True) -> Transition:
+    def _transition(self, action: torch.Tensor, with_positions: bool = True) -> Transition:
         """Advances every environment by one joint step (the single source of truth).
 
         The pre-step observation is the one cached when the state was made (no recomputation).
-        ``positions``: whether the transition carries ``next_position`` (else None).
+        ``with_positions``: whether the transition carries ``next_position`` (else None).
         """
         if self._state is None:
             raise RuntimeError(f"{type(self).__name__}: call reset() before stepping")
@@ -398,7 +398,7 @@ class MultiRobotGridEnv(EnvBase):
             next_waiting=next_state["waiting"],
             terminated=terminated,
             truncated=truncated,
-            next_position=self._readable(next_state)["position"] if positions else None,
+            next_position=self._readable(next_state)["position"] if with_positions else None,
         )
 
     def _check_actions(self, action: torch.Tensor) -> None:
@@ -466,14 +466,14 @@ class MultiRobotGridEnv(EnvBase):
         """
 
     # ------------------------------------------------------------------ lean path (trainer)
-    def step_tensors(self, action: torch.Tensor, positions: bool = True) -> Transition:
+    def step_tensors(self, action: torch.Tensor, with_positions: bool = True) -> Transition:
         """One joint step without tensordicts; see the module docstring.
 
-        ``positions=False`` leaves the transition's ``next_position`` None: the trainer asks
+        ``with_positions=False`` leaves the transition's ``next_position`` None: the trainer asks
         for the robots' coordinates only when its loss reads them (a dynamic correlation
         matrix), because a task may have to compute them (the moving target keeps cells).
         """
-        return self._transition(action, positions)
+        return self._transition(action, with_positions)
 
     def reset_finished(self, done: torch.Tensor) -> None:
         """Partial reset of the environments where ``done [B]`` is True, without a sync.
@@ -581,7 +581,7 @@ class MultiRobotGridEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        t = self._transition(tensordict.get(("agents", "action")), positions=False)
+        t = self._transition(tensordict.get(("agents", "action")), with_positions=False)
         out = self._observation_td()
         out.set(("agents", "reward"), t.reward.unsqueeze(-1))
         out.set("terminated", t.terminated.unsqueeze(-1))

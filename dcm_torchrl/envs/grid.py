@@ -103,6 +103,11 @@ class MoveLookup:
     ) -> torch.Tensor:
         """The entry ``[*B]`` of flat cell ``cell [*B]`` (see :func:`cell_index`) moving by
         ``action [*B]``, of the frozen half where ``frozen [*B]`` is True."""
+        if cell.shape != action.shape:  # e.g. [*B, 2] coordinates (metadata: free anywhere)
+            raise ValueError(
+                f"MoveLookup.key takes flat cells shaped like the actions {tuple(action.shape)}, "
+                f"got {tuple(cell.shape)} (grid.cell_index turns positions into cells)"
+            )
         key = torch.add(action, cell, alpha=self.n_moves)  # [*B]
         if frozen is not None:
             key.add_(frozen, alpha=self.n_cells * self.n_moves)

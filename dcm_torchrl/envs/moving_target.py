@@ -130,8 +130,8 @@ class MovingTargetEnv(MultiRobotGridEnv):
         C, dev = grid_size * grid_size, self.device
         self.cell_position = grid.cell_position(torch.arange(C, device=dev), grid_size)  # [C, 2]
         # Every observation by (holding, target's cell, robot's cell): _observe's one gather.
-        self.observation_table = None
-        if C <= self.OBSERVATION_TABLE_CELLS:
+        self.observation_table = None  # a network's features need none (state_index computes)
+        if C <= self.OBSERVATION_TABLE_CELLS and self.encoding == "index":
             target = torch.arange(C, device=dev).repeat_interleave(C)  # [C C] target-major
             robot = torch.arange(C, device=dev).repeat(C)  # [C C]
             searching = self._observe_cells(target, robot)  # [C C]
@@ -172,11 +172,18 @@ class MovingTargetEnv(MultiRobotGridEnv):
 
     def _internal(self, state: State) -> State:
         state = dict(state)
-        if "cell" not in state:  # a state given by coordinates (hand-made, older checkpoints)
-            state["cell"] = grid.cell_index(state["position"], self.grid_size)  # [B, n]
-            state["target_cell"] = grid.cell_index(state["target"], self.grid_size)  # [B]
-        state.pop("position", None)
-        state.pop("target", None)
+        # Coordinates, where given, say where things are (a hand-made state, an older
+        # checkpoint, or env.state edited); cells given beside them must agree.
+        for coordinates, cells in (("position", "cell"), ("target", "target_cell")):
+            if coordinates not in state:
+                continue
+            derived = grid.cell_index(state.pop(coordinates), self.grid_size)  # [B, n] or [B]
+            if cells in state and not torch.equal(state[cells], derived):
+                raise ValueError(
+                    f"{type(self).__name__}.set_env_state: {coordinates!r} and {cells!r} name "
+                    f"different cells; give one of them"
+                )
+            state[cells] = derived
         return state
 
     def _scene_parts(self, state: State, env_index: int) -> dict:

@@ -84,13 +84,13 @@ def unsupported(trainer) -> str | None:
     # Exact classes: a subclass may change a rule (a reward, the update) that the C++ restates.
     if type(env) is not MovingTargetEnv:
         return f"the native step is MovingTargetEnv's, not {type(env).__name__}'s (env={env.config.name})"
+    if env.encoding != "index":
+        return f"the native step reads index observations, not env.encoding={env.encoding}"
     if env.observation_table is None:
         return (
             f"the native step reads the env's observation table, which grids of more than "
             f"{env.OBSERVATION_TABLE_CELLS} cells do not build (env.grid_size={env.grid_size})"
         )
-    if env.encoding != "index":
-        return f"the native step reads index observations, not env.encoding={env.encoding}"
     if env.device.type != "cpu":
         return f"the native step is CPU code, not device={env.device}"
     if type(learner) is not TabularLearner or type(learner.update_rule) is not TabularQUpdate:
