@@ -26,6 +26,7 @@ is a fresh ``mmap`` (measured here, 8000+ faults a step).
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 import sys
@@ -43,18 +44,11 @@ USER_SETTINGS = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_", "MALLOC_TOP
 #: ``DCM_TORCHRL_KEEP_HEAP=0``: leave glibc's defaults.
 SWITCH = "DCM_TORCHRL_KEEP_HEAP"
 
-_state: dict[str, bool] = {}
 
-
+@functools.cache
 def keep_freed_memory() -> bool:
     """Sets glibc's trim and mmap thresholds, once per process; whether they are set (False
     where ``malloc`` is not glibc's, where ``mallopt`` refused, or where the user set them)."""
-    if "kept" not in _state:
-        _state["kept"] = _set_thresholds()
-    return _state["kept"]
-
-
-def _set_thresholds() -> bool:
     if not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc":
         return False
     if os.environ.get(SWITCH, "1") == "0" or any(name in os.environ for name in USER_SETTINGS):

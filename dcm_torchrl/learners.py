@@ -105,8 +105,11 @@ class Learner(nn.Module):
     def reads_positions(self) -> bool:
         """Whether :meth:`step` reads the transitions' ``next_position`` (a dynamic
         correlation matrix does). The trainer asks the env for the robots' coordinates only
-        then; a learner that does not say may read them."""
-        return True
+        then. Its ``loss`` says (None, a fixed policy: no); a learner or a loss that does not
+        say may read them."""
+        if not hasattr(self, "loss"):
+            return True
+        return self.loss is not None and getattr(self.loss, "reads_positions", True)
 
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         """Learns from one batched joint step (the lean path: no TensorDict).
@@ -200,10 +203,6 @@ class TabularLearner(Learner):
 
     def step(self, t: Transition) -> dict[str, torch.Tensor]:
         return self.update_rule.step(t)
-
-    @property
-    def reads_positions(self) -> bool:
-        return self.loss is not None and getattr(self.loss, "reads_positions", True)
 
     def loss_keys(self):
         if self.loss is None:
@@ -342,10 +341,6 @@ class NeuralLearner(Learner):
         with torch.no_grad():
             q = self.q_network(self._by_run(observation))  # [*R, E, n, A]
         return q if self.n_runs == 1 else q.flatten(0, 1)  # [B, n, A]
-
-    @property
-    def reads_positions(self) -> bool:
-        return getattr(self.loss, "reads_positions", True)
 
     def loss_keys(self):
         return self.loss.tensor_keys

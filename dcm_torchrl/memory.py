@@ -29,6 +29,7 @@ import torch
 from dcm_torchrl.config import NeuralQConfig, TrainConfig
 from dcm_torchrl.envs import ENVS
 from dcm_torchrl.errors import ConfigError
+from dcm_torchrl.objectives.correlation import MATRICES
 
 __all__ = ["FRACTION", "DoesNotFit", "available_memory", "check_fits", "estimate", "format_bytes"]
 
@@ -206,7 +207,8 @@ def _network_parts(cfg: TrainConfig, env_class, S: int, A: int, float_bytes: int
     # waiting and next waiting (bool), action (int64), the next position (int64, [2]) where the
     # loss reads it (a dynamic f), reward (float), and per transition terminated, truncated
     # (bool) and the buffer's int64 index.
-    positions = 2 if getattr(cfg.algo, "correlation", None) == "neighbors" else 0
+    correlation = getattr(cfg.algo, "correlation", None)  # a dynamic one is not a fixed matrix
+    positions = 2 if correlation is not None and correlation not in MATRICES else 0
     transition = (
         n * (2 * observation + 2 + INDEX_BYTES * (1 + positions) + float_bytes) + 2 + INDEX_BYTES
     )

@@ -240,7 +240,7 @@ def bench_package(env_name, B, n, args, device, results, runs: bool = False) -> 
     gen = torch.Generator(device=device)
     gen.manual_seed(1)
     actions = torch.randint(0, env.n_actions, (ACTION_POOL, B, n), generator=gen, device=device)
-    positions = trainer._transition_positions  # as the training step asks
+    positions = learner.reads_positions  # as the training step asks
 
     def env_only(i):
         t = env.step_tensors(actions[i % ACTION_POOL], with_positions=positions)

@@ -76,9 +76,9 @@ class MoveLookup:
     ``[2 C K, 2]``, :attr:`next_cell` ``[2 C K]`` and :attr:`blocked` ``[2 C K]`` are read at
     it (a task may build its own tables of the same keys, such as each entry's reward). A task
     that keeps its entities as flat cells (the moving target) never needs their coordinates
-    to move them. The second half of
-    each table is for **frozen** entities (a robot holding the target): every move stays and
-    none is blocked, so that freezing costs no pass of its own.
+    to move them. The second half of each table is for **frozen** entities (a robot holding
+    the target): every move stays and none is blocked, so that freezing costs no pass of its
+    own.
     """
 
     def __init__(

@@ -295,9 +295,6 @@ class MovingTargetEnv(MultiRobotGridEnv):
         G = self.grid_size
         if self.observation_mode == "absolute":
             return robot * (G * G) + target  # (own cell, target cell)
-        # the offset: (d_row + G - 1) * (2G - 1) + d_col + G - 1
-        d_row = torch.div(target, G, rounding_mode="floor") - torch.div(
-            robot, G, rounding_mode="floor"
-        )
-        d_col = target % G - robot % G
-        return (d_row + G - 1) * (2 * G - 1) + d_col + G - 1
+        # the offset (d_row + G - 1) * (2G - 1) + d_col + G - 1
+        offset = grid.cell_position(target, G) - grid.cell_position(robot, G)  # [..., 2]
+        return (offset[..., 0] + G - 1) * (2 * G - 1) + offset[..., 1] + G - 1
