@@ -38,6 +38,22 @@ CASES = [
     ["robots=2", "num_envs=50", "env.target_moves=false", "env.max_steps=15"],
 ]  # fmt: skip
 
+# Cases of the vector walk (AVX-512, sixteen samples at a time): a team of 2, 4 or 8, a
+# shared table with more samples than rows (small grids keep that small). Each is also trained
+# with the walk turned off, so that both walks are checked on a CPU that has both.
+VECTOR_CASES = [
+    ["robots=8", "num_envs=401", "env.grid_size=5"],  # an odd B: the last env robot by robot
+    ["robots=4", "num_envs=130", "runs=2", "algo=iql", "env.grid_size=4"],  # runs inside a vector
+    ["robots=2", "num_envs=202", "algo.correlation=self", "env.grid_size=4"],
+    ["robots=4", "num_envs=150", "algo.waiting=excluded", "env.grid_size=4"],
+    ["robots=4", "num_envs=90", "algo.waiting=learn", "algo.waiting_reward=-2", "env.grid_size=4"],
+    ["robots=8", "num_envs=200", "env.grid_size=4", "algo.alpha_final=0.1",
+     "algo.alpha_anneal_steps=100", "algo.temperature=5", "algo.temperature_final=0.5",
+     "algo.anneal_steps=80", "algo.gamma=0.7"],
+    ["robots=2", "num_envs=300", "env.target_moves=false", "env.max_steps=15", "env.grid_size=5"],
+    ["robots=4", "num_envs=600", "env.observation=absolute", "env.grid_size=4"],
+]  # fmt: skip
+
 
 def assert_same_training(native: Trainer, torch_step: Trainer) -> None:
     assert native.step_impl == "native" and torch_step.step_impl == "eager"
@@ -64,6 +80,23 @@ def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
     torch_step.train()
     native.train()
     assert_same_training(native, torch_step)
+
+
+@pytest.mark.parametrize("simd", ["1", "0"], ids=["vector", "robot"])
+@pytest.mark.parametrize("overrides", VECTOR_CASES, ids=lambda o: " ".join(o))
+def test_both_walks_train_exactly_like_the_torch_step(overrides, simd, monkeypatch):
+    """The vector walk where this CPU has AVX-512 (else, and with it turned off, robot by
+    robot): each walk is compared with the torch step, and says which it took."""
+    monkeypatch.setenv("DCM_TORCHRL_NATIVE_SIMD", simd)
+    common = ["env.max_steps=40", *overrides, "total_steps=100", "log_interval=25",
+              "eval_interval=50", "eval_steps=40"]  # fmt: skip
+    torch_step = Trainer(config(*common))
+    native = Trainer(config(*common, "native=true"))
+    torch_step.train()
+    native.train()
+    assert_same_training(native, torch_step)
+    vectors = simd == "1" and bool(build.load().dcm_native_has_avx512())
+    assert native._joint_step.walk == ("vector" if vectors else "robot")
 
 
 def test_torch_steps_between_native_steps_change_nothing():
@@ -171,11 +204,15 @@ def test_the_drift_script_compares_eager_and_native(capsys):
         drift.main(["env=box_pushing", "--steps", "5", "--against", "native"])
 
 
-def test_one_thread_trains_as_two():
+@pytest.mark.parametrize(
+    "walk", [["num_envs=64"], ["num_envs=130", "env.grid_size=4"]], ids=["robot", "vector"]
+)
+def test_one_thread_trains_as_two(walk):
     """The threads split environments and robots, never one entry's sum: their number
-    changes no number. The counts are set here: a pytest-xdist worker runs at its share of the
-    cores (tests/conftest.py), which may be one."""
-    common = ["robots=8", "num_envs=64", "total_steps=60", "log_interval=20", "eval_interval=0"]
+    changes no number, on either walk (the second is the vector walk where the CPU has it).
+    The counts are set here: a pytest-xdist worker runs at its share of the cores
+    (tests/conftest.py), which may be one."""
+    common = ["robots=8", *walk, "total_steps=60", "log_interval=20", "eval_interval=0"]
     torch_step = Trainer(config(*common))
     torch_step.train()
     threads = torch.get_num_threads()

@@ -95,6 +95,7 @@ def load() -> ctypes.CDLL:
             raise NativeUnavailable(f"the native step's library did not load: {error}") from error
         library.dcm_native_max_robots.restype = ctypes.c_int64
         library.dcm_native_threads.restype = ctypes.c_int64
-        library.dcm_native_moving_target_step.restype = None
+        library.dcm_native_has_avx512.restype = ctypes.c_int64
+        library.dcm_native_moving_target_step.restype = ctypes.c_int64
         _LIBRARY = library
     return _LIBRARY

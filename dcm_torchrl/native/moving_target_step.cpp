@@ -16,6 +16,11 @@
 //      sample's entry, in sample order (the order that makes each entry's float sum the one
 //      ATen's index_add_ makes);
 //   3. per sample: dQ and its share into the metrics.
+// Each part has two walks: robot by robot (any CPU, any configuration the Python side
+// accepts), and sixteen samples at a time with AVX-512 where the CPU has it and the
+// configuration is the common one (a shared table; see step_vector). A step is bound by
+// instructions, not by memory, so the vector walk is about twice as fast; both give the same
+// bits, and the tests train both against the eager step.
 //
 // Built at first use by dcm_torchrl/native/build.py with -ffp-contract=off (no fused
 // multiply-add: eager torch rounds every product) and no fast-math.
@@ -66,9 +71,10 @@ struct Step {
   int64_t* step_count;  // [B]
   int64_t* obs;         // [B, n] the cached observation of the current state
   // the environment's tables (built by its own code)
-  const int64_t* next_cell;          // [2 C K] grid.MoveLookup
+  // int32 copies (values under 2^31): half the cache lines of the env's int64 tables
+  const int32_t* next_cell;          // [2 C K] grid.MoveLookup
   const float* move_reward;          // [2 C K]
-  const int64_t* observation_table;  // [2 C C] by (holding, target's cell, robot's cell)
+  const int32_t* observation_table;  // [2 C C] by (holding, target's cell, robot's cell)
   float grab_reward;
   int64_t target_moves;
   // random streams: keys [B], salts of (counter, stream) made on the host
@@ -105,6 +111,7 @@ struct Step {
   float* episode_sums;  // [B, 4]
   float* dq;            // [3, B, n]: the "all" group's rows, each B n apart (dq_stride)
   int64_t dq_stride;
+  int64_t simd;  // 1: the AVX-512 walk where it applies (vector_applies), 0: robot by robot
 };
 
 static inline float mix_value(const Step& s, const float* x, int64_t i, float sum) {
@@ -278,6 +285,262 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   for (int64_t i = 0; i < n; ++i) ob[i] = next_ob[i];
 }
 
+// ---------------------------------------------------------------------------------------------
+// The same step, sixteen samples at a time (AVX-512): N robots an environment, 16 / N
+// environments a vector. Every lane computes what the robot-by-robot walk computes for its
+// sample, with the same float32 operations in the same order (a sum over an environment's
+// robots is still taken left to right, one lane at a time), so the two agree bit for bit
+// (tests/test_native.py runs both). It covers the shared table (E > 1) with per-row partial
+// sums and max_a Q, and N in {2, 4, 8}; vector_applies says when, and everything else
+// walks robot by robot. Compiled for AVX-512 whatever the build's flags (target attribute) and
+// taken only on a CPU that has it (dcm_native_has_avx512).
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#define DCM_AVX512 __attribute__((target("avx512f,avx512bw,avx512cd,avx512dq,avx512vl")))
+
+static bool vector_applies(const Step& s) {
+  const bool team = s.n == 2 || s.n == 4 || s.n == 8;
+  return s.simd && team && s.E > 1 && !s.cum_per_sample && s.vmax != nullptr;
+}
+
+namespace {
+
+DCM_AVX512 inline __m512i mix32x(__m512i x) {  // mix32, lane by lane
+  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
+  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(0x7FEB352D));
+  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 15));
+  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(static_cast<int32_t>(0x846CA68Bu)));
+  return _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
+}
+
+DCM_AVX512 inline __m512i load_i64_as_i32(const int64_t* p) {  // 16 int64 -> 16 int32
+  const __m256i lo = _mm512_cvtepi64_epi32(_mm512_loadu_si512(p));
+  const __m256i hi = _mm512_cvtepi64_epi32(_mm512_loadu_si512(p + 8));
+  return _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
+}
+
+DCM_AVX512 inline void store_i32_as_i64(int64_t* p, __m512i x) {
+  _mm512_storeu_si512(p, _mm512_cvtepi32_epi64(_mm512_castsi512_si256(x)));
+  _mm512_storeu_si512(p + 8, _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64(x, 1)));
+}
+
+DCM_AVX512 inline __m512 pick(__mmask16 m, float yes, float no) {
+  return _mm512_mask_blend_ps(m, _mm512_set1_ps(no), _mm512_set1_ps(yes));
+}
+
+// Each lane: its environment's robots' x added left to right, ((x_0 + x_1) + x_2) + ...
+// (row_sum's order), one broadcast of a lane at a time.
+template <int N>
+DCM_AVX512 inline __m512 team_sum(__m512 x, __m512i team_first) {
+  __m512 total = _mm512_permutexvar_ps(team_first, x);
+  for (int j = 1; j < N; ++j)
+    total = _mm512_add_ps(total, _mm512_permutexvar_ps(_mm512_add_epi32(team_first, _mm512_set1_epi32(j)), x));
+  return total;
+}
+
+DCM_AVX512 inline __m512 mix_values(const Step& s, __m512 x, __m512 sum) {  // mix_value
+  switch (s.mix_kind) {
+    case 1: return x;
+    case 2: return _mm512_mul_ps(_mm512_set1_ps(s.mix_a), x);
+    case 3: return _mm512_mul_ps(_mm512_set1_ps(s.mix_b), sum);
+    default:
+      return _mm512_add_ps(_mm512_mul_ps(_mm512_set1_ps(s.mix_a), x), _mm512_mul_ps(_mm512_set1_ps(s.mix_b), sum));
+  }
+}
+
+// A mask of the lanes of the environments whose bit is set in `envs` (bit e: environment e).
+template <int N>
+inline __mmask16 lanes_of(uint32_t envs) {
+  uint32_t lanes = 0;
+  for (int e = 0; e < 16 / N; ++e)
+    if (envs >> e & 1u) lanes |= ((1u << N) - 1u) << (e * N);
+  return static_cast<__mmask16>(lanes);
+}
+
+}  // namespace
+
+// The 16 / N environments from b: their 16 samples k0 = b N ... k0 + 15.
+template <int N>
+DCM_AVX512 static void step_vector(const Step& s, int64_t b, float* counts) {
+  constexpr int V = 16 / N;  // environments in the vector
+  const int64_t k0 = b * N, A = s.A, K = s.K, C = s.C, S = s.S;
+  const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+  const __m512i robot = _mm512_and_si512(lane, _mm512_set1_epi32(N - 1));  // i of each lane
+  const __m512i team_first = _mm512_sub_epi32(lane, robot);               // lane of robot 0
+
+  // the environments' numbers, then one per lane (broadcast into each environment's lanes:
+  // no trip through memory, which a vector load of scalar stores would stall on)
+  int64_t target[V];
+  __m512i run_row = _mm512_setzero_si512(), policy_key = _mm512_setzero_si512(), targets = run_row;
+  int64_t run = b / s.E, into = b - run * s.E;  // env b + e: run `run`, `into` envs into it
+  for (int e = 0; e < V; ++e, ++into) {
+    if (into == s.E) ++run, into = 0;
+    const __mmask16 lanes = lanes_of<N>(1u << e);
+    target[e] = s.target_cell[b + e];
+    run_row = _mm512_mask_set1_epi32(run_row, lanes, static_cast<int32_t>(run * N * S));
+    policy_key = _mm512_mask_set1_epi32(policy_key, lanes, static_cast<int32_t>(static_cast<uint32_t>(s.policy_keys[b + e])));
+    targets = _mm512_mask_set1_epi32(targets, lanes, static_cast<int32_t>(target[e]));
+  }
+  const __m512i row0 = _mm512_add_epi32(run_row, _mm512_mullo_epi32(robot, _mm512_set1_epi32(static_cast<int32_t>(S))));
+  const __m512i ob = load_i64_as_i32(s.obs + k0);
+  const __m512i row = _mm512_add_epi32(row0, ob);  // the table row of each sample's observation
+  const __m128i hold_bytes = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.waiting + k0));
+  const __mmask16 was_holding = _mm_test_epi8_mask(hold_bytes, hold_bytes);
+
+  // 1. act: the inverse CDF of the row's partial sums at one uniform per robot.
+  const __m512i salted = _mm512_xor_si512(policy_key, _mm512_set1_epi32(static_cast<int32_t>(s.policy_salt)));
+  const __m512i draw = mix32x(_mm512_add_epi32(salted, _mm512_mullo_epi32(robot, _mm512_set1_epi32(static_cast<int32_t>(GOLDEN)))));
+  const __m512 top = _mm512_cvtepi32_ps(_mm512_srli_epi32(draw, 8));  // < 2^24: exact
+  const __m512 u = _mm512_mul_ps(_mm512_add_ps(top, _mm512_set1_ps(0.5f)), _mm512_set1_ps(1.0f / 16777216.0f));
+  const __m512i cum_at = _mm512_mullo_epi32(row, _mm512_set1_epi32(static_cast<int32_t>(A)));
+  const __m512 last = _mm512_i32gather_ps(_mm512_add_epi32(cum_at, _mm512_set1_epi32(static_cast<int32_t>(A - 1))), s.cum, 4);
+  const __m512 x = _mm512_mul_ps(u, last);
+  __m512i action = _mm512_setzero_si512();
+  for (int64_t k = 0; k < A - 1; ++k) {
+    const __m512 c = _mm512_i32gather_ps(_mm512_add_epi32(cum_at, _mm512_set1_epi32(static_cast<int32_t>(k))), s.cum, 4);
+    action = _mm512_mask_add_epi32(action, _mm512_cmp_ps_mask(c, x, _CMP_LE_OQ), action, _mm512_set1_epi32(1));
+  }
+  // 2. searching robots move (the lookup's frozen half keeps holders in place, reward 0).
+  __m512i key = _mm512_add_epi32(_mm512_mullo_epi32(load_i64_as_i32(s.cell + k0), _mm512_set1_epi32(static_cast<int32_t>(K))), action);
+  key = _mm512_mask_add_epi32(key, was_holding, key, _mm512_set1_epi32(static_cast<int32_t>(C * K)));
+  const __m512i pos = _mm512_i32gather_epi32(key, s.next_cell, 4);
+  __m512 reward = _mm512_i32gather_ps(key, s.move_reward, 4);
+  __mmask16 grabbed = _mm512_mask_cmpeq_epi32_mask(static_cast<__mmask16>(~was_holding), pos, targets);
+  __mmask16 hold = was_holding | grabbed;
+  // 3. per environment: an unheld target moves; robots on its new cell grab it.
+  if (s.target_moves) {
+    for (int e = 0; e < V; ++e) {
+      const bool any_holding = (hold >> (e * N)) & ((1u << N) - 1u);
+      const int64_t move = below(bits(s.env_keys[b + e], s.move_salt, 0), s.target_choices);
+      const int64_t t = s.next_cell[target[e] * K + move + (any_holding ? C * K : 0)];
+      target[e] = t;
+      s.target_cell[b + e] = t;
+      targets = _mm512_mask_set1_epi32(targets, lanes_of<N>(1u << e), static_cast<int32_t>(t));
+    }
+    const __mmask16 caught = _mm512_mask_cmpeq_epi32_mask(static_cast<__mmask16>(~hold), pos, targets);
+    grabbed |= caught;
+    hold |= caught;
+  }
+  uint32_t terminated = 0, done = 0;
+  for (int e = 0; e < V; ++e) {
+    const bool all_holding = ((hold >> (e * N)) & ((1u << N) - 1u)) == ((1u << N) - 1u);
+    const int64_t steps = s.step_count[b + e] + 1;
+    s.step_count[b + e] = steps;
+    terminated |= static_cast<uint32_t>(all_holding) << e;
+    done |= static_cast<uint32_t>(all_holding || steps >= s.max_steps) << e;
+  }
+  const __mmask16 terminated_lanes = lanes_of<N>(terminated);
+  reward = _mm512_add_ps(reward, _mm512_mul_ps(_mm512_set1_ps(s.grab_reward), pick(grabbed, 1.0f, 0.0f)));
+
+  // 4. the TD error of every robot: y_i = R_i + gamma (1 - term) sum_j f(i, j) V_j(s'_j).
+  const __m512i holding_base = _mm512_maskz_mov_epi32(hold, _mm512_set1_epi32(static_cast<int32_t>(C)));
+  const __m512i obs_at = _mm512_add_epi32(
+      _mm512_mullo_epi32(_mm512_add_epi32(holding_base, targets), _mm512_set1_epi32(static_cast<int32_t>(C))), pos);
+  const __m512i next_ob = _mm512_i32gather_epi32(obs_at, s.observation_table, 4);
+  const __m512 value = _mm512_i32gather_ps(_mm512_add_epi32(row0, next_ob), s.vmax, 4);
+  __m512 fv;
+  if (s.waiting_mode == 1) {  // excluded: row i of f renormalised over the robots that acted
+    const __m512 acted = pick(was_holding, 0.0f, 1.0f);
+    const __m512 weighted = _mm512_mul_ps(acted, value);
+    __m512 denominator = mix_values(s, acted, team_sum<N>(acted, team_first));
+    const __m512 tiny = _mm512_set1_ps(1.17549435e-38f);  // clamp_min(tiny)
+    denominator = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(denominator, tiny, _CMP_LT_OQ), denominator, tiny);
+    fv = _mm512_div_ps(mix_values(s, weighted, team_sum<N>(weighted, team_first)), denominator);
+  } else {
+    fv = mix_values(s, value, team_sum<N>(value, team_first));
+  }
+  const __m512 discount = _mm512_mul_ps(_mm512_set1_ps(s.gamma), pick(terminated_lanes, 0.0f, 1.0f));
+  __m512 r = reward;
+  __mmask16 update = static_cast<__mmask16>(~was_holding);
+  if (s.waiting_mode == 2) {  // learn: waiting robots too, with the waiting reward
+    r = _mm512_mask_blend_ps(was_holding, r, _mm512_set1_ps(s.waiting_reward));
+    update = 0xFFFF;
+  }
+  const __m512i entry = _mm512_add_epi32(_mm512_mullo_epi32(row, _mm512_set1_epi32(static_cast<int32_t>(A))), action);
+  const __m512 q_taken = _mm512_i32gather_ps(entry, s.q, 4);
+  __m512 d = _mm512_sub_ps(_mm512_add_ps(r, _mm512_mul_ps(discount, fv)), q_taken);
+  if (s.has_scale) d = _mm512_mul_ps(d, _mm512_set1_ps(s.scale));
+  alignas(64) int32_t entries[16];
+  _mm512_store_si512(entries, entry);
+  for (uint32_t m = update; m; m &= m - 1) counts[entries[__builtin_ctz(m)]] += 1.0f;  // += 0: no change
+  _mm512_storeu_si512(s.index + k0, entry);
+  if (s.q_before == nullptr) _mm512_storeu_ps(s.q_old + k0, q_taken);
+  _mm512_storeu_ps(s.delta + k0, d);
+  _mm_storeu_si128(reinterpret_cast<__m128i*>(s.weight + k0), _mm_maskz_mov_epi8(update, _mm_set1_epi8(1)));
+
+  // 5. episode metrics (TrainingMetrics.record's first half).
+  __m512 ret = _mm512_add_ps(_mm512_loadu_ps(s.ret + k0), reward);
+  const __m512 mean_return = _mm512_div_ps(team_sum<N>(ret, team_first), _mm512_set1_ps(static_cast<float>(N)));
+  alignas(64) float mean[16];
+  _mm512_store_ps(mean, mean_return);
+  const __mmask16 done_lanes = lanes_of<N>(done);
+  _mm512_storeu_ps(s.ret + k0, _mm512_mul_ps(ret, pick(done_lanes, 0.0f, 1.0f)));
+  for (int e = 0; e < V; ++e) {
+    const bool finished = done >> e & 1u;
+    const float done_f = finished ? 1.0f : 0.0f;
+    float* sums = s.episode_sums + (b + e) * 4;
+    const float length = s.length[b + e] + 1.0f;
+    sums[0] += (terminated >> e & 1u) ? 1.0f : 0.0f;
+    sums[1] += done_f;
+    sums[2] += mean[e * N] * done_f;
+    sums[3] += length * done_f;
+    s.length[b + e] = length * (finished ? 0.0f : 1.0f);
+  }
+  store_i32_as_i64(s.cell + k0, pos);
+  store_i32_as_i64(s.obs + k0, next_ob);
+  _mm_storeu_si128(reinterpret_cast<__m128i*>(s.waiting + k0), _mm_maskz_mov_epi8(hold, _mm_set1_epi8(1)));
+
+  // 6. restart a finished environment (its _spawn: target uniform, robots on other cells).
+  for (uint32_t m = done; m; m &= m - 1) {
+    const int e = __builtin_ctz(m);
+    const int64_t env = b + e, t = below(bits(s.env_keys[env], s.spawn_salt, 0), C);
+    s.target_cell[env] = t;
+    for (int64_t i = 0; i < N; ++i) {
+      int64_t cell = below(bits(s.env_keys[env], s.spawn_salt, static_cast<uint32_t>(i + 1)), C - 1);
+      cell += cell >= t;
+      s.cell[env * N + i] = cell;
+      s.waiting[env * N + i] = false;
+      s.obs[env * N + i] = observe(s, false, t, cell);
+    }
+    s.step_count[env] = 0;
+  }
+}
+
+template <int N>
+static void for_each_vector(const Step& s) {
+  constexpr int V = 16 / N;
+  const int threads = static_cast<int>(std::min<int64_t>(s.count_slots, omp_get_max_threads()));
+  const int64_t vectors = s.B / V;
+#pragma omp parallel num_threads(threads)
+  {
+    float* counts = s.counts + omp_get_thread_num() * ((s.B / s.E) * s.n * s.S * s.A);
+#pragma omp for schedule(static) nowait
+    for (int64_t v = 0; v < vectors; ++v) step_vector<N>(s, v * V, counts);
+#pragma omp for schedule(static)
+    for (int64_t b = vectors * V; b < s.B; ++b) step_env<N>(s, b, counts);
+  }
+}
+
+static bool step_vectors(const Step& s) {
+  if (!vector_applies(s)) return false;
+  switch (s.n) {
+    case 2: for_each_vector<2>(s); break;
+    case 4: for_each_vector<4>(s); break;
+    default: for_each_vector<8>(s);
+  }
+  return true;
+}
+
+static bool has_avx512() {
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
+         __builtin_cpu_supports("avx512vl");
+}
+#else
+static bool step_vectors(const Step&) { return false; }
+static bool has_avx512() { return false; }
+#endif
+
 static inline int64_t table_entries(const Step& s) { return (s.B / s.E) * s.n * s.S * s.A; }
 
 template <int64_t N>
@@ -322,6 +585,60 @@ static inline float share_of(const Step& s, int64_t k, bool small) {
   const int64_t threads = omp_get_num_threads(), thread = omp_get_thread_num();     \
   const int64_t first = s.n * thread / threads, last = s.n * (thread + 1) / threads
 
+// The vector forms of the mean rule and of the statistics (AVX-512, sixteen samples at a
+// time, with a small table: share = weight ? 1 / count : 0 from slot 0). Same operations in
+// the same order as the scalar loops they replace; a vector whose lanes of this thread name an
+// entry twice takes the scalar loop, lane by lane, so each entry's sum keeps sample order.
+#if defined(__x86_64__) && defined(__GNUC__)
+DCM_AVX512 static int64_t scatter_mean_vectors(const Step& s, int64_t first, int64_t last) {
+  const int64_t n = s.n, N = s.B * s.n;
+  uint32_t mine = 0;  // this thread's lanes: its robots' samples
+  for (int lane = 0; lane < 16; ++lane)
+    if (lane % n >= first && lane % n < last) mine |= 1u << lane;
+  const __mmask16 own = static_cast<__mmask16>(mine);
+  const __m512 alpha = _mm512_set1_ps(s.alpha);
+  int64_t k = 0;
+  for (; k + 16 <= N; k += 16) {
+    const __m512i entry = _mm512_loadu_si512(s.index + k);
+    const __m512i twice = _mm512_maskz_conflict_epi32(own, entry);  // earlier lanes, same entry
+    if (_mm512_mask_test_epi32_mask(own, twice, twice)) {
+      for (uint32_t m = mine; m; m &= m - 1) {
+        const int64_t j = k + __builtin_ctz(m);
+        s.q[s.index[j]] += (s.alpha * s.delta[j]) * share_of(s, j, true);
+      }
+      continue;
+    }
+    const __m128i w = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.weight + k));
+    const __m512 share = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), _mm_test_epi8_mask(w, w) & own, entry, s.counts, 4);
+    const __m512 q = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), own, entry, s.q, 4);
+    const __m512 step = _mm512_mul_ps(_mm512_mul_ps(alpha, _mm512_loadu_ps(s.delta + k)), share);
+    _mm512_mask_i32scatter_ps(s.q, own, entry, _mm512_add_ps(q, step), 4);
+  }
+  return k;  // the samples from k on are the scalar loop's
+}
+
+DCM_AVX512 static int64_t update_stats_vectors(const Step& s, int64_t begin, int64_t end) {
+  int64_t k = begin;
+  for (; k + 16 <= end; k += 16) {
+    const __m512i entry = _mm512_loadu_si512(s.index + k);
+    const __m128i w = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.weight + k));
+    const __m512 share = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), _mm_test_epi8_mask(w, w), entry, s.counts, 4);
+    const __m512 old = s.q_before ? _mm512_i32gather_ps(entry, s.q_before, 4) : _mm512_loadu_ps(s.q_old + k);
+    const __m512 weighted = _mm512_mul_ps(share, _mm512_sub_ps(_mm512_i32gather_ps(entry, s.q, 4), old));
+    float* dq = s.dq + k;
+    _mm512_storeu_ps(dq, _mm512_add_ps(_mm512_loadu_ps(dq), weighted));
+    dq += s.dq_stride;
+    _mm512_storeu_ps(dq, _mm512_add_ps(_mm512_loadu_ps(dq), _mm512_abs_ps(weighted)));
+    dq += s.dq_stride;
+    _mm512_storeu_ps(dq, _mm512_add_ps(_mm512_loadu_ps(dq), share));
+  }
+  return k;
+}
+#else
+static int64_t scatter_mean_vectors(const Step&, int64_t, int64_t) { return 0; }
+static int64_t update_stats_vectors(const Step&, int64_t begin, int64_t) { return begin; }
+#endif
+
 static void scatter_mean(const Step& s, bool small) {
   const int64_t n = s.n;
 #pragma omp parallel
@@ -331,7 +648,9 @@ static void scatter_mean(const Step& s, bool small) {
       for (int64_t e = 0; e < table_entries(s); ++e) s.counts[e] = 1.0f / entry_count(s, e);
     }  // (the loop's barrier: every 1 / count is written before any is read)
     FOR_THIS_THREADS_ROBOTS(first, last);
-    for (int64_t b = 0; b < s.B; ++b)
+    // the vectors' samples first (in sample order), then the rest robot by robot
+    const int64_t start = s.simd && small && 16 % n == 0 ? scatter_mean_vectors(s, first, last) / n : 0;
+    for (int64_t b = start; b < s.B; ++b)
       for (int64_t i = first; i < last; ++i) {
         const int64_t k = b * n + i;
         s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k, small);
@@ -347,24 +666,36 @@ int64_t dcm_native_max_robots() { return 64; }
 // How many threads an OpenMP region starts here (the slots of the count scratch).
 int64_t dcm_native_threads() { return omp_get_max_threads(); }
 
-void dcm_native_moving_target_step(const Step* step) {
+// Whether this CPU runs the vector walk (AVX-512 F, BW, CD, DQ and VL).
+int64_t dcm_native_has_avx512() { return has_avx512(); }
+
+// The step; returns 1 where it walked the samples sixteen at a time, 0 robot by robot.
+int64_t dcm_native_moving_target_step(const Step* step) {
   const Step& s = *step;
-  switch (s.n) {  // the common team sizes, unrolled
-    case 2: for_each_env<2>(s); break;
-    case 4: for_each_env<4>(s); break;
-    case 8: for_each_env<8>(s); break;
-    default: for_each_env<0>(s);
+  const bool vectors = step_vectors(s);
+  if (!vectors) {
+    switch (s.n) {  // the common team sizes, unrolled
+      case 2: for_each_env<2>(s); break;
+      case 4: for_each_env<4>(s); break;
+      case 8: for_each_env<8>(s); break;
+      default: for_each_env<0>(s);
+    }
   }
-  if (s.E == 1) return;  // each run's one env updated its own entries in place
+  if (s.E == 1) return vectors;  // each run's one env updated its own entries in place
   const bool small = small_table(s);
   scatter_mean(s, small);
   const int64_t N = s.B * s.n, entries = table_entries(s);
 #pragma omp parallel
   {
+    // blocks of 256 samples, each in vectors (with a small table) and its tail one by one
+    const int64_t blocks = (N + 255) / 256;
 #pragma omp for schedule(static)
-    for (int64_t k = 0; k < N; ++k) {
-      const float old = s.q_before ? s.q_before[s.index[k]] : s.q_old[k];
-      add_update_stats(s, k, share_of(s, k, small), s.q[s.index[k]] - old);
+    for (int64_t block = 0; block < blocks; ++block) {
+      const int64_t begin = block * 256, end = std::min(N, begin + 256);
+      for (int64_t k = s.simd && small ? update_stats_vectors(s, begin, end) : begin; k < end; ++k) {
+        const float old = s.q_before ? s.q_before[s.index[k]] : s.q_old[k];
+        add_update_stats(s, k, share_of(s, k, small), s.q[s.index[k]] - old);
+      }
     }
     // The scratch back to zero: all of it when that is less work than the samples' entries,
     // else those entries, each thread its robots'.
@@ -379,6 +710,7 @@ void dcm_native_moving_target_step(const Step* step) {
             s.counts[slot * entries + s.index[b * s.n + i]] = 0.0f;
     }
   }
+  return vectors;
 }
 
 }  // extern "C"

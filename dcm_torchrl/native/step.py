@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import os
 
 import torch
 
@@ -64,7 +65,7 @@ class _Step(ctypes.Structure):
         *_fields(_I64, "has_scale"),
         *_fields(_P, "index", "delta", "weight", "q_old", "q_before"),
         *_fields(_P, "ret", "length", "episode_sums", "dq"),
-        *_fields(_I64, "dq_stride"),
+        *_fields(_I64, "dq_stride", "simd"),
     ]
 
 
@@ -172,9 +173,9 @@ class NativeStep:
         C, lookup = G * G, env.move_lookup
         loss, table = learner.loss, learner.q_table
         self._tables = {
-            "next_cell": lookup.next_cell.contiguous(),
+            "next_cell": lookup.next_cell.to(torch.int32).contiguous(),
             "move_reward": env.move_reward.to(torch.float32).contiguous(),
-            "observation_table": env.observation_table.contiguous(),
+            "observation_table": env.observation_table.to(torch.int32).contiguous(),
         }
         empty = torch.empty
         slots = self.library.dcm_native_threads()  # one count scratch per thread
@@ -200,9 +201,13 @@ class NativeStep:
         s.waiting_mode = WAITING_MODES.index(loss.waiting)  # the C++'s 0, 1, 2
         s.waiting_reward = loss.waiting_reward
         s.gamma, s.alpha = loss.gamma, learner.update_rule.alpha
+        s.simd = int(use_simd() and bool(self.library.dcm_native_has_avx512()))
         for name, tensor in (*self._tables.items(), *self._scratch.items()):
             setattr(s, name, tensor.data_ptr())
         self._owned: dict[str, torch.Tensor] = {}
+        #: How the last step walked the samples: "vector" (AVX-512, sixteen at a time) or
+        #: "robot" (one robot after another); None before the first step.
+        self.walk: str | None = None
         self._obs: torch.Tensor | None = None
 
     def _own_state(self) -> dict[str, torch.Tensor]:
@@ -268,6 +273,13 @@ class NativeStep:
             self._q_before.copy_(learner.q_table.table.detach().view(-1))
         s.q_before = None if self._q_before is None else self._q_before.data_ptr()
         s.dq_stride = metrics._dq[0].numel()
-        self.library.dcm_native_moving_target_step(ctypes.byref(s))
+        vectors = self.library.dcm_native_moving_target_step(ctypes.byref(s))
+        self.walk = "vector" if vectors else "robot"
         env.rng.advance()
         policy_rng.advance()
+
+
+def use_simd() -> bool:
+    """Whether the native step may take its AVX-512 walk (where the CPU has it):
+    ``DCM_TORCHRL_NATIVE_SIMD=0`` keeps the robot-by-robot walk (the two agree bit for bit)."""
+    return os.environ.get("DCM_TORCHRL_NATIVE_SIMD", "1") != "0"
