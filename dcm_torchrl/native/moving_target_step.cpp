@@ -298,9 +298,19 @@ static void step_env(const Step& s, int64_t b, float* counts) {
 #include <immintrin.h>
 #define DCM_AVX512 __attribute__((target("avx512f,avx512bw,avx512cd,avx512dq,avx512vl")))
 
+static bool has_avx512() {
+  static const bool has = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+                          __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
+                          __builtin_cpu_supports("avx512vl");
+  return has;
+}
+
+// Whether the vectors may run: asked for (s.simd) and on a CPU that has them, whoever asks.
+static bool vectors_allowed(const Step& s) { return s.simd && has_avx512(); }
+
 static bool vector_applies(const Step& s) {
   const bool team = s.n == 2 || s.n == 4 || s.n == 8;
-  return s.simd && team && s.E > 1 && !s.cum_per_sample && s.vmax != nullptr;
+  return vectors_allowed(s) && team && s.E > 1 && !s.cum_per_sample && s.vmax != nullptr;
 }
 
 namespace {
@@ -506,9 +516,12 @@ DCM_AVX512 static void step_vector(const Step& s, int64_t b, float* counts) {
   }
 }
 
+// The environment loop in vectors (and its last B mod 16 / N environments robot by robot);
+// false, having done nothing, when B is under one vector.
 template <int N>
-static void for_each_vector(const Step& s) {
+static bool for_each_vector(const Step& s) {
   constexpr int V = 16 / N;
+  if (s.B < V) return false;
   const int threads = static_cast<int>(std::min<int64_t>(s.count_slots, omp_get_max_threads()));
   const int64_t vectors = s.B / V;
 #pragma omp parallel num_threads(threads)
@@ -519,26 +532,24 @@ static void for_each_vector(const Step& s) {
 #pragma omp for schedule(static)
     for (int64_t b = vectors * V; b < s.B; ++b) step_env<N>(s, b, counts);
   }
-}
-
-static bool step_vectors(const Step& s) {
-  if (!vector_applies(s)) return false;
-  switch (s.n) {
-    case 2: for_each_vector<2>(s); break;
-    case 4: for_each_vector<4>(s); break;
-    default: for_each_vector<8>(s);
-  }
   return true;
 }
 
-static bool has_avx512() {
-  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-         __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
-         __builtin_cpu_supports("avx512vl");
+// The environment loop in vectors where they apply; false: nothing done, it is the robot
+// walk's.
+static bool step_vectors(const Step& s) {
+  if (!vector_applies(s)) return false;
+  switch (s.n) {
+    case 2: return for_each_vector<2>(s);
+    case 4: return for_each_vector<4>(s);
+    default: return for_each_vector<8>(s);
+  }
 }
+
 #else
 static bool step_vectors(const Step&) { return false; }
 static bool has_avx512() { return false; }
+static bool vectors_allowed(const Step&) { return false; }
 #endif
 
 static inline int64_t table_entries(const Step& s) { return (s.B / s.E) * s.n * s.S * s.A; }
@@ -649,7 +660,7 @@ static void scatter_mean(const Step& s, bool small) {
     }  // (the loop's barrier: every 1 / count is written before any is read)
     FOR_THIS_THREADS_ROBOTS(first, last);
     // the vectors' samples first (in sample order), then the rest robot by robot
-    const int64_t start = s.simd && small && 16 % n == 0 ? scatter_mean_vectors(s, first, last) / n : 0;
+    const int64_t start = vectors_allowed(s) && small && 16 % n == 0 ? scatter_mean_vectors(s, first, last) / n : 0;
     for (int64_t b = start; b < s.B; ++b)
       for (int64_t i = first; i < last; ++i) {
         const int64_t k = b * n + i;
@@ -692,7 +703,7 @@ int64_t dcm_native_moving_target_step(const Step* step) {
 #pragma omp for schedule(static)
     for (int64_t block = 0; block < blocks; ++block) {
       const int64_t begin = block * 256, end = std::min(N, begin + 256);
-      for (int64_t k = s.simd && small ? update_stats_vectors(s, begin, end) : begin; k < end; ++k) {
+      for (int64_t k = vectors_allowed(s) && small ? update_stats_vectors(s, begin, end) : begin; k < end; ++k) {
         const float old = s.q_before ? s.q_before[s.index[k]] : s.q_old[k];
         add_update_stats(s, k, share_of(s, k, small), s.q[s.index[k]] - old);
       }

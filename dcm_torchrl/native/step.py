@@ -205,8 +205,9 @@ class NativeStep:
         for name, tensor in (*self._tables.items(), *self._scratch.items()):
             setattr(s, name, tensor.data_ptr())
         self._owned: dict[str, torch.Tensor] = {}
-        #: How the last step walked the samples: "vector" (AVX-512, sixteen at a time) or
-        #: "robot" (one robot after another); None before the first step.
+        #: How the last step's environment loop walked: "vector" (AVX-512, sixteen samples at
+        #: a time) or "robot" (one robot after another); None before the first step. (The mean
+        #: rule and the statistics take vectors wherever the CPU has them and ``simd`` is on.)
         self.walk: str | None = None
         self._obs: torch.Tensor | None = None
 
