@@ -70,8 +70,9 @@ def assert_same_training(native: Trainer, torch_step: Trainer) -> None:
         assert curves(a) == curves(b)
 
 
-@pytest.mark.parametrize("overrides", CASES, ids=lambda o: " ".join(o))
-def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
+def train_both_ways(overrides) -> Trainer:
+    """Trains ``overrides`` on the torch step and on the native step, asserts they trained the
+    same, and returns the native trainer."""
     # env.max_steps first, so that a case's own wins: evaluations play their episodes out
     common = ["env.max_steps=40", *overrides, "total_steps=100", "log_interval=25",
               "eval_interval=50", "eval_steps=40"]  # fmt: skip
@@ -80,6 +81,12 @@ def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
     torch_step.train()
     native.train()
     assert_same_training(native, torch_step)
+    return native
+
+
+@pytest.mark.parametrize("overrides", CASES, ids=lambda o: " ".join(o))
+def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
+    train_both_ways(overrides)
 
 
 @pytest.mark.parametrize("simd", ["1", "0"], ids=["vector", "robot"])
@@ -88,13 +95,7 @@ def test_both_walks_train_exactly_like_the_torch_step(overrides, simd, monkeypat
     """The vector walk where this CPU has AVX-512 (else, and with it turned off, robot by
     robot): each walk is compared with the torch step, and says which it took."""
     monkeypatch.setenv("DCM_TORCHRL_NATIVE_SIMD", simd)
-    common = ["env.max_steps=40", *overrides, "total_steps=100", "log_interval=25",
-              "eval_interval=50", "eval_steps=40"]  # fmt: skip
-    torch_step = Trainer(config(*common))
-    native = Trainer(config(*common, "native=true"))
-    torch_step.train()
-    native.train()
-    assert_same_training(native, torch_step)
+    native = train_both_ways(overrides)
     vectors = simd == "1" and bool(build.load().dcm_native_has_avx512())
     assert native._joint_step.walk == ("vector" if vectors else "robot")
 
