@@ -111,7 +111,7 @@ struct Step {
   float* episode_sums;  // [B, 4]
   float* dq;            // [3, B, n]: the "all" group's rows, each B n apart (dq_stride)
   int64_t dq_stride;
-  int64_t simd;  // 1: the AVX-512 walk where it applies (vector_applies), 0: robot by robot
+  int64_t simd;  // 1: vectors where the CPU has AVX-512 and they apply, 0: robot by robot
 };
 
 static inline float mix_value(const Step& s, const float* x, int64_t i, float sum) {
@@ -150,6 +150,48 @@ static inline int64_t observe(const Step& s, bool holding, int64_t target, int64
   return s.observation_table[((holding ? s.C : 0) + target) * s.C + robot];
 }
 
+// What both walks do once per environment (step_env and step_vector).
+
+// The target's new cell (MovingTargetEnv: one of the moves, frozen while anyone holds it).
+static inline int64_t moved_target(const Step& s, int64_t b, int64_t target, bool any_holding) {
+  const int64_t move = below(bits(s.env_keys[b], s.move_salt, 0), s.target_choices);
+  return s.next_cell[target * s.K + move + (any_holding ? s.C * s.K : 0)];
+}
+
+// TrainingMetrics.record's episode sums of environment b, and its length (reset if done).
+static inline void record_episode(const Step& s, int64_t b, float mean_return, bool terminated, bool done) {
+  const float done_f = done ? 1.0f : 0.0f, length = s.length[b] + 1.0f;
+  float* sums = s.episode_sums + b * 4;
+  sums[0] += terminated ? 1.0f : 0.0f;
+  sums[1] += done_f;
+  sums[2] += mean_return * done_f;
+  sums[3] += length * done_f;
+  s.length[b] = length * (done ? 0.0f : 1.0f);
+}
+
+// A finished environment's restart (its _spawn: target uniform, robots on other cells), into
+// its n robots' cells, holds and observations.
+static inline void restart(const Step& s, int64_t b, int64_t n, int64_t* cell, bool* hold, int64_t* ob) {
+  const int64_t t = below(bits(s.env_keys[b], s.spawn_salt, 0), s.C);
+  s.target_cell[b] = t;
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t r = below(bits(s.env_keys[b], s.spawn_salt, static_cast<uint32_t>(i + 1)), s.C - 1);
+    r += r >= t;
+    cell[i] = r;
+    hold[i] = false;
+    ob[i] = observe(s, false, t, r);
+  }
+  s.step_count[b] = 0;
+}
+
+static inline int64_t table_entries(const Step& s) { return (s.B / s.E) * s.n * s.S * s.A; }
+
+// The environment loop's threads: at most one per count slot (torch.set_num_threads may have
+// raised the count since the slots were made).
+static inline int loop_threads(const Step& s) {
+  return static_cast<int>(std::min<int64_t>(s.count_slots, omp_get_max_threads()));
+}
+
 // One environment's step; N > 0: the team size known at compile time (its loops unrolled).
 template <int64_t N>
 static void step_env(const Step& s, int64_t b, float* counts) {
@@ -185,9 +227,7 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   }
   // 3. an unheld target moves; robots on its new cell grab it.
   if (s.target_moves) {
-    const int64_t move = below(bits(s.env_keys[b], s.move_salt, 0), s.target_choices);
-    const int64_t key = *tgt * K + move + (any_holding ? C * K : 0);
-    const int64_t new_cell = *tgt = s.next_cell[key];
+    const int64_t new_cell = *tgt = moved_target(s, b, *tgt, any_holding);
     for (int64_t i = 0; i < n; ++i) {
       const bool caught = pos[i] == new_cell && !hold[i];
       grabbed[i] = grabbed[i] || caught;
@@ -257,31 +297,13 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   // 5. episode metrics (TrainingMetrics.record's first half).
   float* ret = s.ret + b * n;
   for (int64_t i = 0; i < n; ++i) ret[i] += reward[i];
-  s.length[b] += 1.0f;
   const bool done = terminated || truncated;
-  const float done_f = done ? 1.0f : 0.0f, keep = done ? 0.0f : 1.0f;
-  float* sums = s.episode_sums + b * 4;
-  const float mean_return = row_sum(ret, n) / static_cast<float>(n);
-  sums[0] += terminated ? 1.0f : 0.0f;
-  sums[1] += done_f;
-  sums[2] += mean_return * done_f;
-  sums[3] += s.length[b] * done_f;
+  record_episode(s, b, row_sum(ret, n) / static_cast<float>(n), terminated, done);
+  const float keep = done ? 0.0f : 1.0f;
   for (int64_t i = 0; i < n; ++i) ret[i] *= keep;
-  s.length[b] *= keep;
 
-  // 6. restart a finished environment (its _spawn: target uniform, robots on other cells).
-  if (done) {
-    const int64_t t = below(bits(s.env_keys[b], s.spawn_salt, 0), C);
-    *tgt = t;
-    for (int64_t i = 0; i < n; ++i) {
-      int64_t r = below(bits(s.env_keys[b], s.spawn_salt, static_cast<uint32_t>(i + 1)), C - 1);
-      r += r >= t;
-      pos[i] = r;
-      hold[i] = false;
-      next_ob[i] = observe(s, false, t, r);
-    }
-    s.step_count[b] = 0;
-  }
+  // 6. restart a finished environment.
+  if (done) restart(s, b, n, pos, hold, next_ob);
   for (int64_t i = 0; i < n; ++i) ob[i] = next_ob[i];
 }
 
@@ -293,7 +315,7 @@ static void step_env(const Step& s, int64_t b, float* counts) {
 // (tests/test_native.py runs both). It covers the shared table (E > 1) with per-row partial
 // sums and max_a Q, and N in {2, 4, 8}; vector_applies says when, and everything else
 // walks robot by robot. Compiled for AVX-512 whatever the build's flags (target attribute) and
-// taken only on a CPU that has it (dcm_native_has_avx512).
+// taken only on a CPU that has it (vectors_allowed, whatever Step.simd asks).
 #if defined(__x86_64__) && defined(__GNUC__)
 #include <immintrin.h>
 #define DCM_AVX512 __attribute__((target("avx512f,avx512bw,avx512cd,avx512dq,avx512vl")))
@@ -421,8 +443,7 @@ DCM_AVX512 static void step_vector(const Step& s, int64_t b, float* counts) {
   if (s.target_moves) {
     for (int e = 0; e < V; ++e) {
       const bool any_holding = (hold >> (e * N)) & ((1u << N) - 1u);
-      const int64_t move = below(bits(s.env_keys[b + e], s.move_salt, 0), s.target_choices);
-      const int64_t t = s.next_cell[target[e] * K + move + (any_holding ? C * K : 0)];
+      const int64_t t = moved_target(s, b + e, target[e], any_holding);
       target[e] = t;
       s.target_cell[b + e] = t;
       targets = _mm512_mask_set1_epi32(targets, lanes_of<N>(1u << e), static_cast<int32_t>(t));
@@ -485,34 +506,15 @@ DCM_AVX512 static void step_vector(const Step& s, int64_t b, float* counts) {
   _mm512_store_ps(mean, mean_return);
   const __mmask16 done_lanes = lanes_of<N>(done);
   _mm512_storeu_ps(s.ret + k0, _mm512_mul_ps(ret, pick(done_lanes, 0.0f, 1.0f)));
-  for (int e = 0; e < V; ++e) {
-    const bool finished = done >> e & 1u;
-    const float done_f = finished ? 1.0f : 0.0f;
-    float* sums = s.episode_sums + (b + e) * 4;
-    const float length = s.length[b + e] + 1.0f;
-    sums[0] += (terminated >> e & 1u) ? 1.0f : 0.0f;
-    sums[1] += done_f;
-    sums[2] += mean[e * N] * done_f;
-    sums[3] += length * done_f;
-    s.length[b + e] = length * (finished ? 0.0f : 1.0f);
-  }
+  for (int e = 0; e < V; ++e) record_episode(s, b + e, mean[e * N], terminated >> e & 1u, done >> e & 1u);
   store_i32_as_i64(s.cell + k0, pos);
   store_i32_as_i64(s.obs + k0, next_ob);
   _mm_storeu_si128(reinterpret_cast<__m128i*>(s.waiting + k0), _mm_maskz_mov_epi8(hold, _mm_set1_epi8(1)));
 
-  // 6. restart a finished environment (its _spawn: target uniform, robots on other cells).
+  // 6. restart a finished environment (over the stores above).
   for (uint32_t m = done; m; m &= m - 1) {
-    const int e = __builtin_ctz(m);
-    const int64_t env = b + e, t = below(bits(s.env_keys[env], s.spawn_salt, 0), C);
-    s.target_cell[env] = t;
-    for (int64_t i = 0; i < N; ++i) {
-      int64_t cell = below(bits(s.env_keys[env], s.spawn_salt, static_cast<uint32_t>(i + 1)), C - 1);
-      cell += cell >= t;
-      s.cell[env * N + i] = cell;
-      s.waiting[env * N + i] = false;
-      s.obs[env * N + i] = observe(s, false, t, cell);
-    }
-    s.step_count[env] = 0;
+    const int64_t env = b + __builtin_ctz(m);
+    restart(s, env, N, s.cell + env * N, s.waiting + env * N, s.obs + env * N);
   }
 }
 
@@ -522,11 +524,10 @@ template <int N>
 static bool for_each_vector(const Step& s) {
   constexpr int V = 16 / N;
   if (s.B < V) return false;
-  const int threads = static_cast<int>(std::min<int64_t>(s.count_slots, omp_get_max_threads()));
   const int64_t vectors = s.B / V;
-#pragma omp parallel num_threads(threads)
+#pragma omp parallel num_threads(loop_threads(s))
   {
-    float* counts = s.counts + omp_get_thread_num() * ((s.B / s.E) * s.n * s.S * s.A);
+    float* counts = s.counts + omp_get_thread_num() * table_entries(s);
 #pragma omp for schedule(static) nowait
     for (int64_t v = 0; v < vectors; ++v) step_vector<N>(s, v * V, counts);
 #pragma omp for schedule(static)
@@ -552,13 +553,9 @@ static bool has_avx512() { return false; }
 static bool vectors_allowed(const Step&) { return false; }
 #endif
 
-static inline int64_t table_entries(const Step& s) { return (s.B / s.E) * s.n * s.S * s.A; }
-
 template <int64_t N>
 static void for_each_env(const Step& s) {
-  // At most one thread per count slot (torch.set_num_threads may have raised the count since).
-  const int threads = static_cast<int>(std::min<int64_t>(s.count_slots, omp_get_max_threads()));
-#pragma omp parallel num_threads(threads)
+#pragma omp parallel num_threads(loop_threads(s))
   {
     float* counts = s.counts + omp_get_thread_num() * table_entries(s);
 #pragma omp for schedule(static)
@@ -591,6 +588,11 @@ static inline float share_of(const Step& s, int64_t k, bool small) {
   return (s.weight[k] ? 1.0f : 0.0f) / entry_count(s, e);
 }
 
+// Sample k's addition to its entry: alpha * delta times its share (the mean rule's term).
+static inline void add_to_entry(const Step& s, int64_t k, bool small) {
+  s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k, small);
+}
+
 // The robots [first, last) of this thread, when the threads split the robots.
 #define FOR_THIS_THREADS_ROBOTS(first, last)                                         \
   const int64_t threads = omp_get_num_threads(), thread = omp_get_thread_num();     \
@@ -613,10 +615,7 @@ DCM_AVX512 static int64_t scatter_mean_vectors(const Step& s, int64_t first, int
     const __m512i entry = _mm512_loadu_si512(s.index + k);
     const __m512i twice = _mm512_maskz_conflict_epi32(own, entry);  // earlier lanes, same entry
     if (_mm512_mask_test_epi32_mask(own, twice, twice)) {
-      for (uint32_t m = mine; m; m &= m - 1) {
-        const int64_t j = k + __builtin_ctz(m);
-        s.q[s.index[j]] += (s.alpha * s.delta[j]) * share_of(s, j, true);
-      }
+      for (uint32_t m = mine; m; m &= m - 1) add_to_entry(s, k + __builtin_ctz(m), true);
       continue;
     }
     const __m128i w = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.weight + k));
@@ -662,10 +661,7 @@ static void scatter_mean(const Step& s, bool small) {
     // the vectors' samples first (in sample order), then the rest robot by robot
     const int64_t start = vectors_allowed(s) && small && 16 % n == 0 ? scatter_mean_vectors(s, first, last) / n : 0;
     for (int64_t b = start; b < s.B; ++b)
-      for (int64_t i = first; i < last; ++i) {
-        const int64_t k = b * n + i;
-        s.q[s.index[k]] += (s.alpha * s.delta[k]) * share_of(s, k, small);
-      }
+      for (int64_t i = first; i < last; ++i) add_to_entry(s, b * n + i, small);
   }
 }
 

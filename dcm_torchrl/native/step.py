@@ -201,7 +201,7 @@ class NativeStep:
         s.waiting_mode = WAITING_MODES.index(loss.waiting)  # the C++'s 0, 1, 2
         s.waiting_reward = loss.waiting_reward
         s.gamma, s.alpha = loss.gamma, learner.update_rule.alpha
-        s.simd = int(use_simd() and bool(self.library.dcm_native_has_avx512()))
+        s.simd = int(use_simd())  # the C++ takes vectors only where the CPU has AVX-512
         for name, tensor in (*self._tables.items(), *self._scratch.items()):
             setattr(s, name, tensor.data_ptr())
         self._owned: dict[str, torch.Tensor] = {}
