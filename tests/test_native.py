@@ -17,6 +17,7 @@ from helpers import config
 from test_checkpoints import SHORT, assert_same_run, curves, signal_at
 
 from dcm_torchrl.native import build
+from dcm_torchrl.native.step import SIMD_BITS, WALKS
 from dcm_torchrl.signals import Interrupted
 from dcm_torchrl.trainer import Trainer
 
@@ -89,15 +90,23 @@ def test_the_native_step_trains_exactly_like_the_torch_step(overrides):
     train_both_ways(overrides)
 
 
-@pytest.mark.parametrize("simd", ["1", "0"], ids=["vector", "robot"])
+@pytest.mark.parametrize("simd", ["avx512", "avx2", "0"])
 @pytest.mark.parametrize("overrides", VECTOR_CASES, ids=lambda o: " ".join(o))
-def test_both_walks_train_exactly_like_the_torch_step(overrides, simd, monkeypatch):
-    """The vector walk where this CPU has AVX-512 (else, and with it turned off, robot by
-    robot): each walk is compared with the torch step, and says which it took."""
+def test_every_walk_trains_exactly_like_the_torch_step(overrides, simd, monkeypatch):
+    """Each walk this CPU has (AVX-512, AVX2; robot by robot always) is compared with the
+    torch step, and says which it took: the widest of those allowed that the CPU has."""
     monkeypatch.setenv("DCM_TORCHRL_NATIVE_SIMD", simd)
     native = train_both_ways(overrides)
-    vectors = simd == "1" and bool(build.load().dcm_native_has_avx512())
-    assert native._joint_step.walk == ("vector" if vectors else "robot")
+    assert (
+        native._joint_step.walk
+        == WALKS[min(SIMD_BITS[simd], build.load().dcm_native_vector_bits())]
+    )
+
+
+def test_an_unknown_simd_setting_is_refused(monkeypatch):
+    monkeypatch.setenv("DCM_TORCHRL_NATIVE_SIMD", "sse9")
+    with pytest.raises(ValueError, match="DCM_TORCHRL_NATIVE_SIMD='sse9'.*avx512"):
+        Trainer(config("robots=2", "num_envs=4", "native=true"))
 
 
 def test_torch_steps_between_native_steps_change_nothing():
@@ -206,13 +215,18 @@ def test_the_drift_script_compares_eager_and_native(capsys):
 
 
 @pytest.mark.parametrize(
-    "walk", [["num_envs=64"], ["num_envs=130", "env.grid_size=4"]], ids=["robot", "vector"]
-)
-def test_one_thread_trains_as_two(walk):
+    "walk, simd",
+    [(["num_envs=64"], "avx512"), (["num_envs=130", "env.grid_size=4"], "avx512"),
+     (["num_envs=130", "env.grid_size=4"], "avx2")],
+    ids=["robot", "avx512", "avx2"],
+)  # fmt: skip
+def test_one_thread_trains_as_two(walk, simd, monkeypatch):
     """The threads split environments and robots, never one entry's sum: their number
-    changes no number, on either walk (the second is the vector walk where the CPU has it).
+    changes no number, on any walk (the second and third are the vector walks where the CPU
+    has them).
     The counts are set here: a pytest-xdist worker runs at its share of the cores
     (tests/conftest.py), which may be one."""
+    monkeypatch.setenv("DCM_TORCHRL_NATIVE_SIMD", simd)
     common = ["robots=8", *walk, "total_steps=60", "log_interval=20", "eval_interval=0"]
     torch_step = Trainer(config(*common))
     torch_step.train()

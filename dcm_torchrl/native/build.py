@@ -27,6 +27,8 @@ import tempfile
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("moving_target_step.cpp")
+#: The files SOURCE includes (the vector walks): part of the cache key too.
+HEADERS = (Path(__file__).with_name("vector_walk.h"),)
 FLAGS = ("-O3", "-fopenmp", "-fPIC", "-shared", "-std=c++17", "-ffp-contract=off", "-fno-fast-math")
 COMPILERS = ("c++", "g++", "clang++")
 
@@ -53,7 +55,8 @@ def cache_dir() -> Path:
 
 def library_path(cxx: str) -> Path:
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), cxx.encode()):
+    sources = (SOURCE, *HEADERS)
+    for part in (*(f.read_bytes() for f in sources), " ".join(FLAGS).encode(), cxx.encode()):
         digest.update(part)
     return cache_dir() / f"moving_target_step-{digest.hexdigest()[:16]}.so"
 
@@ -95,7 +98,7 @@ def load() -> ctypes.CDLL:
             raise NativeUnavailable(f"the native step's library did not load: {error}") from error
         library.dcm_native_max_robots.restype = ctypes.c_int64
         library.dcm_native_threads.restype = ctypes.c_int64
-        library.dcm_native_has_avx512.restype = ctypes.c_int64
+        library.dcm_native_vector_bits.restype = ctypes.c_int64
         library.dcm_native_moving_target_step.restype = ctypes.c_int64
         _LIBRARY = library
     return _LIBRARY

@@ -16,11 +16,11 @@
 //      sample's entry, in sample order (the order that makes each entry's float sum the one
 //      ATen's index_add_ makes);
 //   3. per sample: dQ and its share into the metrics.
-// Each part has two walks: robot by robot (any CPU, any configuration the Python side
-// accepts), and sixteen samples at a time with AVX-512 where the CPU has it and the
-// configuration is the common one (a shared table; see step_vector). A step is bound by
-// instructions, not by memory, so the vector walk is about twice as fast; both give the same
-// bits, and the tests train both against the eager step.
+// Each part has three walks: robot by robot (any CPU, any configuration the Python side
+// accepts), and sixteen (AVX-512) or eight (AVX2) samples at a time where the CPU has them
+// and the configuration is the common one (a shared table; vector_walk.h). A step is bound by
+// instructions, not by memory, so the vector walks are 1.6-2.2x as fast; all give the same
+// bits, and the tests train each against the eager step.
 //
 // Built at first use by dcm_torchrl/native/build.py with -ffp-contract=off (no fused
 // multiply-add: eager torch rounds every product) and no fast-math.
@@ -30,6 +30,9 @@
 #include <cstdint>
 
 #include <omp.h>
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -111,7 +114,7 @@ struct Step {
   float* episode_sums;  // [B, 4]
   float* dq;            // [3, B, n]: the "all" group's rows, each B n apart (dq_stride)
   int64_t dq_stride;
-  int64_t simd;  // 1: vectors where the CPU has AVX-512 and they apply, 0: robot by robot
+  int64_t simd;  // the widest vectors allowed, in bits: 512, 256, or 0 (robot by robot)
 };
 
 static inline float mix_value(const Step& s, const float* x, int64_t i, float sum) {
@@ -307,252 +310,6 @@ static void step_env(const Step& s, int64_t b, float* counts) {
   for (int64_t i = 0; i < n; ++i) ob[i] = next_ob[i];
 }
 
-// ---------------------------------------------------------------------------------------------
-// The same step, sixteen samples at a time (AVX-512): N robots an environment, 16 / N
-// environments a vector. Every lane computes what the robot-by-robot walk computes for its
-// sample, with the same float32 operations in the same order (a sum over an environment's
-// robots is still taken left to right, one lane at a time), so the two agree bit for bit
-// (tests/test_native.py runs both). It covers the shared table (E > 1) with per-row partial
-// sums and max_a Q, and N in {2, 4, 8}; vector_applies says when, and everything else
-// walks robot by robot. Compiled for AVX-512 whatever the build's flags (target attribute) and
-// taken only on a CPU that has it (vectors_allowed, whatever Step.simd asks).
-#if defined(__x86_64__) && defined(__GNUC__)
-#include <immintrin.h>
-#define DCM_AVX512 __attribute__((target("avx512f,avx512bw,avx512cd,avx512dq,avx512vl")))
-
-static bool has_avx512() {
-  static const bool has = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-                          __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
-                          __builtin_cpu_supports("avx512vl");
-  return has;
-}
-
-// Whether the vectors may run: asked for (s.simd) and on a CPU that has them, whoever asks.
-static bool vectors_allowed(const Step& s) { return s.simd && has_avx512(); }
-
-static bool vector_applies(const Step& s) {
-  const bool team = s.n == 2 || s.n == 4 || s.n == 8;
-  return vectors_allowed(s) && team && s.E > 1 && !s.cum_per_sample && s.vmax != nullptr;
-}
-
-namespace {
-
-DCM_AVX512 inline __m512i mix32x(__m512i x) {  // mix32, lane by lane
-  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
-  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(0x7FEB352D));
-  x = _mm512_xor_si512(x, _mm512_srli_epi32(x, 15));
-  x = _mm512_mullo_epi32(x, _mm512_set1_epi32(static_cast<int32_t>(0x846CA68Bu)));
-  return _mm512_xor_si512(x, _mm512_srli_epi32(x, 16));
-}
-
-DCM_AVX512 inline __m512i load_i64_as_i32(const int64_t* p) {  // 16 int64 -> 16 int32
-  const __m256i lo = _mm512_cvtepi64_epi32(_mm512_loadu_si512(p));
-  const __m256i hi = _mm512_cvtepi64_epi32(_mm512_loadu_si512(p + 8));
-  return _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
-}
-
-DCM_AVX512 inline void store_i32_as_i64(int64_t* p, __m512i x) {
-  _mm512_storeu_si512(p, _mm512_cvtepi32_epi64(_mm512_castsi512_si256(x)));
-  _mm512_storeu_si512(p + 8, _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64(x, 1)));
-}
-
-DCM_AVX512 inline __m512 pick(__mmask16 m, float yes, float no) {
-  return _mm512_mask_blend_ps(m, _mm512_set1_ps(no), _mm512_set1_ps(yes));
-}
-
-// Each lane: its environment's robots' x added left to right, ((x_0 + x_1) + x_2) + ...
-// (row_sum's order), one broadcast of a lane at a time.
-template <int N>
-DCM_AVX512 inline __m512 team_sum(__m512 x, __m512i team_first) {
-  __m512 total = _mm512_permutexvar_ps(team_first, x);
-  for (int j = 1; j < N; ++j)
-    total = _mm512_add_ps(total, _mm512_permutexvar_ps(_mm512_add_epi32(team_first, _mm512_set1_epi32(j)), x));
-  return total;
-}
-
-DCM_AVX512 inline __m512 mix_values(const Step& s, __m512 x, __m512 sum) {  // mix_value
-  switch (s.mix_kind) {
-    case 1: return x;
-    case 2: return _mm512_mul_ps(_mm512_set1_ps(s.mix_a), x);
-    case 3: return _mm512_mul_ps(_mm512_set1_ps(s.mix_b), sum);
-    default:
-      return _mm512_add_ps(_mm512_mul_ps(_mm512_set1_ps(s.mix_a), x), _mm512_mul_ps(_mm512_set1_ps(s.mix_b), sum));
-  }
-}
-
-// A mask of the lanes of the environments whose bit is set in `envs` (bit e: environment e).
-template <int N>
-inline __mmask16 lanes_of(uint32_t envs) {
-  uint32_t lanes = 0;
-  for (int e = 0; e < 16 / N; ++e)
-    if (envs >> e & 1u) lanes |= ((1u << N) - 1u) << (e * N);
-  return static_cast<__mmask16>(lanes);
-}
-
-}  // namespace
-
-// The 16 / N environments from b: their 16 samples k0 = b N ... k0 + 15.
-template <int N>
-DCM_AVX512 static void step_vector(const Step& s, int64_t b, float* counts) {
-  constexpr int V = 16 / N;  // environments in the vector
-  const int64_t k0 = b * N, A = s.A, K = s.K, C = s.C, S = s.S;
-  const __m512i lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-  const __m512i robot = _mm512_and_si512(lane, _mm512_set1_epi32(N - 1));  // i of each lane
-  const __m512i team_first = _mm512_sub_epi32(lane, robot);               // lane of robot 0
-
-  // the environments' numbers, then one per lane (broadcast into each environment's lanes:
-  // no trip through memory, which a vector load of scalar stores would stall on)
-  int64_t target[V];
-  __m512i run_row = _mm512_setzero_si512(), policy_key = _mm512_setzero_si512(), targets = run_row;
-  int64_t run = b / s.E, into = b - run * s.E;  // env b + e: run `run`, `into` envs into it
-  for (int e = 0; e < V; ++e, ++into) {
-    if (into == s.E) ++run, into = 0;
-    const __mmask16 lanes = lanes_of<N>(1u << e);
-    target[e] = s.target_cell[b + e];
-    run_row = _mm512_mask_set1_epi32(run_row, lanes, static_cast<int32_t>(run * N * S));
-    policy_key = _mm512_mask_set1_epi32(policy_key, lanes, static_cast<int32_t>(static_cast<uint32_t>(s.policy_keys[b + e])));
-    targets = _mm512_mask_set1_epi32(targets, lanes, static_cast<int32_t>(target[e]));
-  }
-  const __m512i row0 = _mm512_add_epi32(run_row, _mm512_mullo_epi32(robot, _mm512_set1_epi32(static_cast<int32_t>(S))));
-  const __m512i ob = load_i64_as_i32(s.obs + k0);
-  const __m512i row = _mm512_add_epi32(row0, ob);  // the table row of each sample's observation
-  const __m128i hold_bytes = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.waiting + k0));
-  const __mmask16 was_holding = _mm_test_epi8_mask(hold_bytes, hold_bytes);
-
-  // 1. act: the inverse CDF of the row's partial sums at one uniform per robot.
-  const __m512i salted = _mm512_xor_si512(policy_key, _mm512_set1_epi32(static_cast<int32_t>(s.policy_salt)));
-  const __m512i draw = mix32x(_mm512_add_epi32(salted, _mm512_mullo_epi32(robot, _mm512_set1_epi32(static_cast<int32_t>(GOLDEN)))));
-  const __m512 top = _mm512_cvtepi32_ps(_mm512_srli_epi32(draw, 8));  // < 2^24: exact
-  const __m512 u = _mm512_mul_ps(_mm512_add_ps(top, _mm512_set1_ps(0.5f)), _mm512_set1_ps(1.0f / 16777216.0f));
-  const __m512i cum_at = _mm512_mullo_epi32(row, _mm512_set1_epi32(static_cast<int32_t>(A)));
-  const __m512 last = _mm512_i32gather_ps(_mm512_add_epi32(cum_at, _mm512_set1_epi32(static_cast<int32_t>(A - 1))), s.cum, 4);
-  const __m512 x = _mm512_mul_ps(u, last);
-  __m512i action = _mm512_setzero_si512();
-  for (int64_t k = 0; k < A - 1; ++k) {
-    const __m512 c = _mm512_i32gather_ps(_mm512_add_epi32(cum_at, _mm512_set1_epi32(static_cast<int32_t>(k))), s.cum, 4);
-    action = _mm512_mask_add_epi32(action, _mm512_cmp_ps_mask(c, x, _CMP_LE_OQ), action, _mm512_set1_epi32(1));
-  }
-  // 2. searching robots move (the lookup's frozen half keeps holders in place, reward 0).
-  __m512i key = _mm512_add_epi32(_mm512_mullo_epi32(load_i64_as_i32(s.cell + k0), _mm512_set1_epi32(static_cast<int32_t>(K))), action);
-  key = _mm512_mask_add_epi32(key, was_holding, key, _mm512_set1_epi32(static_cast<int32_t>(C * K)));
-  const __m512i pos = _mm512_i32gather_epi32(key, s.next_cell, 4);
-  __m512 reward = _mm512_i32gather_ps(key, s.move_reward, 4);
-  __mmask16 grabbed = _mm512_mask_cmpeq_epi32_mask(static_cast<__mmask16>(~was_holding), pos, targets);
-  __mmask16 hold = was_holding | grabbed;
-  // 3. per environment: an unheld target moves; robots on its new cell grab it.
-  if (s.target_moves) {
-    for (int e = 0; e < V; ++e) {
-      const bool any_holding = (hold >> (e * N)) & ((1u << N) - 1u);
-      const int64_t t = moved_target(s, b + e, target[e], any_holding);
-      target[e] = t;
-      s.target_cell[b + e] = t;
-      targets = _mm512_mask_set1_epi32(targets, lanes_of<N>(1u << e), static_cast<int32_t>(t));
-    }
-    const __mmask16 caught = _mm512_mask_cmpeq_epi32_mask(static_cast<__mmask16>(~hold), pos, targets);
-    grabbed |= caught;
-    hold |= caught;
-  }
-  uint32_t terminated = 0, done = 0;
-  for (int e = 0; e < V; ++e) {
-    const bool all_holding = ((hold >> (e * N)) & ((1u << N) - 1u)) == ((1u << N) - 1u);
-    const int64_t steps = s.step_count[b + e] + 1;
-    s.step_count[b + e] = steps;
-    terminated |= static_cast<uint32_t>(all_holding) << e;
-    done |= static_cast<uint32_t>(all_holding || steps >= s.max_steps) << e;
-  }
-  const __mmask16 terminated_lanes = lanes_of<N>(terminated);
-  reward = _mm512_add_ps(reward, _mm512_mul_ps(_mm512_set1_ps(s.grab_reward), pick(grabbed, 1.0f, 0.0f)));
-
-  // 4. the TD error of every robot: y_i = R_i + gamma (1 - term) sum_j f(i, j) V_j(s'_j).
-  const __m512i holding_base = _mm512_maskz_mov_epi32(hold, _mm512_set1_epi32(static_cast<int32_t>(C)));
-  const __m512i obs_at = _mm512_add_epi32(
-      _mm512_mullo_epi32(_mm512_add_epi32(holding_base, targets), _mm512_set1_epi32(static_cast<int32_t>(C))), pos);
-  const __m512i next_ob = _mm512_i32gather_epi32(obs_at, s.observation_table, 4);
-  const __m512 value = _mm512_i32gather_ps(_mm512_add_epi32(row0, next_ob), s.vmax, 4);
-  __m512 fv;
-  if (s.waiting_mode == 1) {  // excluded: row i of f renormalised over the robots that acted
-    const __m512 acted = pick(was_holding, 0.0f, 1.0f);
-    const __m512 weighted = _mm512_mul_ps(acted, value);
-    __m512 denominator = mix_values(s, acted, team_sum<N>(acted, team_first));
-    const __m512 tiny = _mm512_set1_ps(1.17549435e-38f);  // clamp_min(tiny)
-    denominator = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(denominator, tiny, _CMP_LT_OQ), denominator, tiny);
-    fv = _mm512_div_ps(mix_values(s, weighted, team_sum<N>(weighted, team_first)), denominator);
-  } else {
-    fv = mix_values(s, value, team_sum<N>(value, team_first));
-  }
-  const __m512 discount = _mm512_mul_ps(_mm512_set1_ps(s.gamma), pick(terminated_lanes, 0.0f, 1.0f));
-  __m512 r = reward;
-  __mmask16 update = static_cast<__mmask16>(~was_holding);
-  if (s.waiting_mode == 2) {  // learn: waiting robots too, with the waiting reward
-    r = _mm512_mask_blend_ps(was_holding, r, _mm512_set1_ps(s.waiting_reward));
-    update = 0xFFFF;
-  }
-  const __m512i entry = _mm512_add_epi32(_mm512_mullo_epi32(row, _mm512_set1_epi32(static_cast<int32_t>(A))), action);
-  const __m512 q_taken = _mm512_i32gather_ps(entry, s.q, 4);
-  __m512 d = _mm512_sub_ps(_mm512_add_ps(r, _mm512_mul_ps(discount, fv)), q_taken);
-  if (s.has_scale) d = _mm512_mul_ps(d, _mm512_set1_ps(s.scale));
-  alignas(64) int32_t entries[16];
-  _mm512_store_si512(entries, entry);
-  for (uint32_t m = update; m; m &= m - 1) counts[entries[__builtin_ctz(m)]] += 1.0f;  // += 0: no change
-  _mm512_storeu_si512(s.index + k0, entry);
-  if (s.q_before == nullptr) _mm512_storeu_ps(s.q_old + k0, q_taken);
-  _mm512_storeu_ps(s.delta + k0, d);
-  _mm_storeu_si128(reinterpret_cast<__m128i*>(s.weight + k0), _mm_maskz_mov_epi8(update, _mm_set1_epi8(1)));
-
-  // 5. episode metrics (TrainingMetrics.record's first half).
-  __m512 ret = _mm512_add_ps(_mm512_loadu_ps(s.ret + k0), reward);
-  const __m512 mean_return = _mm512_div_ps(team_sum<N>(ret, team_first), _mm512_set1_ps(static_cast<float>(N)));
-  alignas(64) float mean[16];
-  _mm512_store_ps(mean, mean_return);
-  const __mmask16 done_lanes = lanes_of<N>(done);
-  _mm512_storeu_ps(s.ret + k0, _mm512_mul_ps(ret, pick(done_lanes, 0.0f, 1.0f)));
-  for (int e = 0; e < V; ++e) record_episode(s, b + e, mean[e * N], terminated >> e & 1u, done >> e & 1u);
-  store_i32_as_i64(s.cell + k0, pos);
-  store_i32_as_i64(s.obs + k0, next_ob);
-  _mm_storeu_si128(reinterpret_cast<__m128i*>(s.waiting + k0), _mm_maskz_mov_epi8(hold, _mm_set1_epi8(1)));
-
-  // 6. restart a finished environment (over the stores above).
-  for (uint32_t m = done; m; m &= m - 1) {
-    const int64_t env = b + __builtin_ctz(m);
-    restart(s, env, N, s.cell + env * N, s.waiting + env * N, s.obs + env * N);
-  }
-}
-
-// The environment loop in vectors (and its last B mod 16 / N environments robot by robot);
-// false, having done nothing, when B is under one vector.
-template <int N>
-static bool for_each_vector(const Step& s) {
-  constexpr int V = 16 / N;
-  if (s.B < V) return false;
-  const int64_t vectors = s.B / V;
-#pragma omp parallel num_threads(loop_threads(s))
-  {
-    float* counts = s.counts + omp_get_thread_num() * table_entries(s);
-#pragma omp for schedule(static) nowait
-    for (int64_t v = 0; v < vectors; ++v) step_vector<N>(s, v * V, counts);
-#pragma omp for schedule(static)
-    for (int64_t b = vectors * V; b < s.B; ++b) step_env<N>(s, b, counts);
-  }
-  return true;
-}
-
-// The environment loop in vectors where they apply; false: nothing done, it is the robot
-// walk's.
-static bool step_vectors(const Step& s) {
-  if (!vector_applies(s)) return false;
-  switch (s.n) {
-    case 2: return for_each_vector<2>(s);
-    case 4: return for_each_vector<4>(s);
-    default: return for_each_vector<8>(s);
-  }
-}
-
-#else
-static bool step_vectors(const Step&) { return false; }
-static bool has_avx512() { return false; }
-static bool vectors_allowed(const Step&) { return false; }
-#endif
-
 template <int64_t N>
 static void for_each_env(const Step& s) {
 #pragma omp parallel num_threads(loop_threads(s))
@@ -598,12 +355,81 @@ static inline void add_to_entry(const Step& s, int64_t k, bool small) {
   const int64_t threads = omp_get_num_threads(), thread = omp_get_thread_num();     \
   const int64_t first = s.n * thread / threads, last = s.n * (thread + 1) / threads
 
-// The vector forms of the mean rule and of the statistics (AVX-512, sixteen samples at a
-// time, with a small table: share = weight ? 1 / count : 0 from slot 0). Same operations in
-// the same order as the scalar loops they replace; a vector whose lanes of this thread name an
-// entry twice takes the scalar loop, lane by lane, so each entry's sum keeps sample order.
+// ---------------------------------------------------------------------------------------------
+// The vector walks (vector_walk.h): the same step W::L samples at a time, written once and
+// compiled for AVX-512 (16 lanes) and AVX2 (8 lanes) by target attributes, whatever the
+// build's flags; each is taken only on a CPU that has it (vector_width). They cover the
+// shared table (E > 1) with per-row partial sums and max_a Q, and N in {2, 4, 8}
+// (vector_applies); everything else walks robot by robot.
 #if defined(__x86_64__) && defined(__GNUC__)
-DCM_AVX512 static int64_t scatter_mean_vectors(const Step& s, int64_t first, int64_t last) {
+#define DCM_VECTORS 1
+
+namespace avx512 {
+#define DCM_TARGET __attribute__((target("avx512f,avx512bw,avx512cd,avx512dq,avx512vl")))
+
+// AVX-512's operations for vector_walk.h: 16 lanes of int32 / float32, masks in k registers.
+struct W {
+  static constexpr int L = 16;
+  using I = __m512i;
+  using F = __m512;
+  DCM_TARGET static I iota() { return _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15); }
+  DCM_TARGET static I set1(int32_t x) { return _mm512_set1_epi32(x); }
+  DCM_TARGET static F set1f(float x) { return _mm512_set1_ps(x); }
+  DCM_TARGET static I add(I a, I b) { return _mm512_add_epi32(a, b); }
+  DCM_TARGET static I sub(I a, I b) { return _mm512_sub_epi32(a, b); }
+  DCM_TARGET static I mul(I a, I b) { return _mm512_mullo_epi32(a, b); }
+  DCM_TARGET static I bit_and(I a, I b) { return _mm512_and_si512(a, b); }
+  DCM_TARGET static I bit_xor(I a, I b) { return _mm512_xor_si512(a, b); }
+  template <int BITS>
+  DCM_TARGET static I shift_right(I a) { return _mm512_srli_epi32(a, BITS); }
+  DCM_TARGET static F add(F a, F b) { return _mm512_add_ps(a, b); }
+  DCM_TARGET static F sub(F a, F b) { return _mm512_sub_ps(a, b); }
+  DCM_TARGET static F mul(F a, F b) { return _mm512_mul_ps(a, b); }
+  DCM_TARGET static F div(F a, F b) { return _mm512_div_ps(a, b); }
+  DCM_TARGET static F abs(F a) { return _mm512_abs_ps(a); }
+  DCM_TARGET static F to_float(I a) { return _mm512_cvtepi32_ps(a); }
+  DCM_TARGET static F permute(F x, I index) { return _mm512_permutexvar_ps(index, x); }
+  DCM_TARGET static I gather(const int32_t* base, I index) { return _mm512_i32gather_epi32(index, base, 4); }
+  DCM_TARGET static F gather(const float* base, I index) { return _mm512_i32gather_ps(index, base, 4); }
+  DCM_TARGET static F gather_where(const float* base, I index, uint32_t m) {  // 0 elsewhere
+    return _mm512_mask_i32gather_ps(_mm512_setzero_ps(), static_cast<__mmask16>(m), index, base, 4);
+  }
+  DCM_TARGET static uint32_t less_equal(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_LE_OQ); }
+  DCM_TARGET static uint32_t less(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_LT_OQ); }
+  DCM_TARGET static uint32_t equal(I a, I b) { return _mm512_cmpeq_epi32_mask(a, b); }
+  DCM_TARGET static I add_where(I a, uint32_t m, I b) { return _mm512_mask_add_epi32(a, static_cast<__mmask16>(m), a, b); }
+  DCM_TARGET static I set_where(I a, uint32_t m, int32_t x) { return _mm512_mask_set1_epi32(a, static_cast<__mmask16>(m), x); }
+  DCM_TARGET static F select(uint32_t m, F yes, F no) { return _mm512_mask_blend_ps(static_cast<__mmask16>(m), no, yes); }
+  DCM_TARGET static F pick(uint32_t m, float yes, float no) { return select(m, set1f(yes), set1f(no)); }
+  DCM_TARGET static I load(const int32_t* p) { return _mm512_loadu_si512(p); }
+  DCM_TARGET static F load(const float* p) { return _mm512_loadu_ps(p); }
+  DCM_TARGET static void store(int32_t* p, I x) { _mm512_storeu_si512(p, x); }
+  DCM_TARGET static void store(float* p, F x) { _mm512_storeu_ps(p, x); }
+  DCM_TARGET static I load_i64(const int64_t* p) {  // 16 int64 -> 16 int32
+    const __m256i lo = _mm512_cvtepi64_epi32(_mm512_loadu_si512(p));
+    const __m256i hi = _mm512_cvtepi64_epi32(_mm512_loadu_si512(p + 8));
+    return _mm512_inserti64x4(_mm512_castsi256_si512(lo), hi, 1);
+  }
+  DCM_TARGET static void store_i64(int64_t* p, I x) {
+    _mm512_storeu_si512(p, _mm512_cvtepi32_epi64(_mm512_castsi512_si256(x)));
+    _mm512_storeu_si512(p + 8, _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64(x, 1)));
+  }
+  DCM_TARGET static uint32_t load_bools(const void* p) {  // 16 bytes of 0 / 1
+    const __m128i bytes = _mm_loadu_si128(static_cast<const __m128i*>(p));
+    return _mm_test_epi8_mask(bytes, bytes);
+  }
+  DCM_TARGET static void store_bools(void* p, uint32_t m) {
+    _mm_storeu_si128(static_cast<__m128i*>(p), _mm_maskz_mov_epi8(static_cast<__mmask16>(m), _mm_set1_epi8(1)));
+  }
+};
+
+#include "vector_walk.h"
+
+// The mean rule in vectors (a small table), for this thread's robots [first, last): each
+// entry's additions stay in sample order, so a vector whose lanes of this thread name an
+// entry twice (AVX-512's conflict detection) takes the scalar loop, lane by lane; the others
+// gather, add and scatter. Returns where the scalar loop takes over.
+DCM_TARGET static int64_t scatter_mean(const Step& s, int64_t first, int64_t last) {
   const int64_t n = s.n, N = s.B * s.n;
   uint32_t mine = 0;  // this thread's lanes: its robots' samples
   for (int lane = 0; lane < 16; ++lane)
@@ -618,36 +444,148 @@ DCM_AVX512 static int64_t scatter_mean_vectors(const Step& s, int64_t first, int
       for (uint32_t m = mine; m; m &= m - 1) add_to_entry(s, k + __builtin_ctz(m), true);
       continue;
     }
-    const __m128i w = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.weight + k));
-    const __m512 share = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), _mm_test_epi8_mask(w, w) & own, entry, s.counts, 4);
-    const __m512 q = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), own, entry, s.q, 4);
+    const __m512 share = W::gather_where(s.counts, entry, W::load_bools(s.weight + k) & mine);
+    const __m512 q = W::gather_where(s.q, entry, mine);
     const __m512 step = _mm512_mul_ps(_mm512_mul_ps(alpha, _mm512_loadu_ps(s.delta + k)), share);
     _mm512_mask_i32scatter_ps(s.q, own, entry, _mm512_add_ps(q, step), 4);
   }
-  return k;  // the samples from k on are the scalar loop's
-}
-
-DCM_AVX512 static int64_t update_stats_vectors(const Step& s, int64_t begin, int64_t end) {
-  int64_t k = begin;
-  for (; k + 16 <= end; k += 16) {
-    const __m512i entry = _mm512_loadu_si512(s.index + k);
-    const __m128i w = _mm_loadu_si128(reinterpret_cast<const __m128i*>(s.weight + k));
-    const __m512 share = _mm512_mask_i32gather_ps(_mm512_setzero_ps(), _mm_test_epi8_mask(w, w), entry, s.counts, 4);
-    const __m512 old = s.q_before ? _mm512_i32gather_ps(entry, s.q_before, 4) : _mm512_loadu_ps(s.q_old + k);
-    const __m512 weighted = _mm512_mul_ps(share, _mm512_sub_ps(_mm512_i32gather_ps(entry, s.q, 4), old));
-    float* dq = s.dq + k;
-    _mm512_storeu_ps(dq, _mm512_add_ps(_mm512_loadu_ps(dq), weighted));
-    dq += s.dq_stride;
-    _mm512_storeu_ps(dq, _mm512_add_ps(_mm512_loadu_ps(dq), _mm512_abs_ps(weighted)));
-    dq += s.dq_stride;
-    _mm512_storeu_ps(dq, _mm512_add_ps(_mm512_loadu_ps(dq), share));
-  }
   return k;
 }
+#undef DCM_TARGET
+}  // namespace avx512
+
+namespace avx2 {
+#define DCM_TARGET __attribute__((target("avx2")))
+
+// AVX2's operations for vector_walk.h: 8 lanes; a mask is a vector of all-ones lanes here,
+// turned from and into the walk's bit sets.
+struct W {
+  static constexpr int L = 8;
+  using I = __m256i;
+  using F = __m256;
+  DCM_TARGET static I iota() { return _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7); }
+  DCM_TARGET static I lanes(uint32_t m) {  // bit set -> all-ones lanes
+    const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    return _mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32(static_cast<int32_t>(m)), bit), bit);
+  }
+  DCM_TARGET static uint32_t bits(__m256 lanes) { return static_cast<uint32_t>(_mm256_movemask_ps(lanes)); }
+  DCM_TARGET static I set1(int32_t x) { return _mm256_set1_epi32(x); }
+  DCM_TARGET static F set1f(float x) { return _mm256_set1_ps(x); }
+  DCM_TARGET static I add(I a, I b) { return _mm256_add_epi32(a, b); }
+  DCM_TARGET static I sub(I a, I b) { return _mm256_sub_epi32(a, b); }
+  DCM_TARGET static I mul(I a, I b) { return _mm256_mullo_epi32(a, b); }
+  DCM_TARGET static I bit_and(I a, I b) { return _mm256_and_si256(a, b); }
+  DCM_TARGET static I bit_xor(I a, I b) { return _mm256_xor_si256(a, b); }
+  template <int BITS>
+  DCM_TARGET static I shift_right(I a) { return _mm256_srli_epi32(a, BITS); }
+  DCM_TARGET static F add(F a, F b) { return _mm256_add_ps(a, b); }
+  DCM_TARGET static F sub(F a, F b) { return _mm256_sub_ps(a, b); }
+  DCM_TARGET static F mul(F a, F b) { return _mm256_mul_ps(a, b); }
+  DCM_TARGET static F div(F a, F b) { return _mm256_div_ps(a, b); }
+  DCM_TARGET static F abs(F a) { return _mm256_and_ps(a, _mm256_castsi256_ps(_mm256_set1_epi32(0x7FFFFFFF))); }
+  DCM_TARGET static F to_float(I a) { return _mm256_cvtepi32_ps(a); }
+  DCM_TARGET static F permute(F x, I index) { return _mm256_permutevar8x32_ps(x, index); }
+  DCM_TARGET static I gather(const int32_t* base, I index) { return _mm256_i32gather_epi32(base, index, 4); }
+  DCM_TARGET static F gather(const float* base, I index) { return _mm256_i32gather_ps(base, index, 4); }
+  DCM_TARGET static F gather_where(const float* base, I index, uint32_t m) {  // 0 elsewhere
+    return _mm256_mask_i32gather_ps(_mm256_setzero_ps(), base, index, _mm256_castsi256_ps(lanes(m)), 4);
+  }
+  DCM_TARGET static uint32_t less_equal(F a, F b) { return bits(_mm256_cmp_ps(a, b, _CMP_LE_OQ)); }
+  DCM_TARGET static uint32_t less(F a, F b) { return bits(_mm256_cmp_ps(a, b, _CMP_LT_OQ)); }
+  DCM_TARGET static uint32_t equal(I a, I b) { return bits(_mm256_castsi256_ps(_mm256_cmpeq_epi32(a, b))); }
+  DCM_TARGET static I add_where(I a, uint32_t m, I b) { return _mm256_add_epi32(a, _mm256_and_si256(lanes(m), b)); }
+  DCM_TARGET static I set_where(I a, uint32_t m, int32_t x) { return _mm256_blendv_epi8(a, _mm256_set1_epi32(x), lanes(m)); }
+  DCM_TARGET static F select(uint32_t m, F yes, F no) { return _mm256_blendv_ps(no, yes, _mm256_castsi256_ps(lanes(m))); }
+  DCM_TARGET static F pick(uint32_t m, float yes, float no) { return select(m, set1f(yes), set1f(no)); }
+  DCM_TARGET static I load(const int32_t* p) { return _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)); }
+  DCM_TARGET static F load(const float* p) { return _mm256_loadu_ps(p); }
+  DCM_TARGET static void store(int32_t* p, I x) { _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), x); }
+  DCM_TARGET static void store(float* p, F x) { _mm256_storeu_ps(p, x); }
+  DCM_TARGET static I load_i64(const int64_t* p) {  // 8 int64 -> 8 int32 (their low halves)
+    const __m256i even = _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6);
+    const __m256i lo = _mm256_permutevar8x32_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)), even);
+    const __m256i hi = _mm256_permutevar8x32_epi32(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(p + 4)), even);
+    return _mm256_blend_epi32(lo, hi, 0xF0);
+  }
+  DCM_TARGET static void store_i64(int64_t* p, I x) {
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), _mm256_cvtepi32_epi64(_mm256_castsi256_si128(x)));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(p + 4), _mm256_cvtepi32_epi64(_mm256_extracti128_si256(x, 1)));
+  }
+  DCM_TARGET static uint32_t load_bools(const void* p) {  // 8 bytes of 0 / 1
+    const __m128i bytes = _mm_loadl_epi64(static_cast<const __m128i*>(p));
+    return static_cast<uint32_t>(_mm_movemask_epi8(_mm_cmpgt_epi8(bytes, _mm_setzero_si128()))) & 0xFFu;
+  }
+  DCM_TARGET static void store_bools(void* p, uint32_t m) {
+    uint8_t* bytes = static_cast<uint8_t*>(p);
+    for (int l = 0; l < 8; ++l) bytes[l] = m >> l & 1u;
+  }
+};
+
+#include "vector_walk.h"
+#undef DCM_TARGET
+}  // namespace avx2
+
+static bool has_avx512() {
+  static const bool has = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+                          __builtin_cpu_supports("avx512cd") && __builtin_cpu_supports("avx512dq") &&
+                          __builtin_cpu_supports("avx512vl");
+  return has;
+}
+
+static bool has_avx2() {
+  static const bool has = __builtin_cpu_supports("avx2");
+  return has;
+}
 #else
-static int64_t scatter_mean_vectors(const Step&, int64_t, int64_t) { return 0; }
-static int64_t update_stats_vectors(const Step&, int64_t begin, int64_t) { return begin; }
+static bool has_avx512() { return false; }
+static bool has_avx2() { return false; }
 #endif
+
+// The widest vectors this step may take: as wide as Step.simd allows (0, 256 or 512 bits)
+// and this CPU has, whoever set it; 0: robot by robot.
+static int64_t vector_width(const Step& s) {
+  if (s.simd >= 512 && has_avx512()) return 512;
+  if (s.simd >= 256 && has_avx2()) return 256;
+  return 0;
+}
+
+static bool vector_applies(const Step& s) {
+  const bool team = s.n == 2 || s.n == 4 || s.n == 8;
+  return vector_width(s) && team && s.E > 1 && !s.cum_per_sample && s.vmax != nullptr;
+}
+
+// The environment loop in vectors where they apply: the width walked (0: none, nothing done).
+static int64_t step_vectors(const Step& s) {
+  if (!vector_applies(s)) return 0;
+#ifdef DCM_VECTORS
+  if (vector_width(s) == 512) return avx512::env_loop(s) ? 512 : 0;
+  return avx2::env_loop(s) ? 256 : 0;
+#else
+  return 0;
+#endif
+}
+
+// The statistics pass over [begin, end) in the widest vectors allowed; where the scalar loop
+// takes over.
+static int64_t update_stats_vectors(const Step& s, int64_t begin, int64_t end) {
+#ifdef DCM_VECTORS
+  switch (vector_width(s)) {
+    case 512: return avx512::update_stats(s, begin, end);
+    case 256: return avx2::update_stats(s, begin, end);
+  }
+#endif
+  return begin;
+}
+
+// The mean rule in vectors (AVX-512 only: it needs conflict detection and a scatter); where
+// the scalar loop takes over.
+static int64_t scatter_mean_vectors(const Step& s, int64_t first, int64_t last) {
+#ifdef DCM_VECTORS
+  if (vector_width(s) == 512) return avx512::scatter_mean(s, first, last);
+#endif
+  return 0;
+}
+
 
 static void scatter_mean(const Step& s, bool small) {
   const int64_t n = s.n;
@@ -659,7 +597,7 @@ static void scatter_mean(const Step& s, bool small) {
     }  // (the loop's barrier: every 1 / count is written before any is read)
     FOR_THIS_THREADS_ROBOTS(first, last);
     // the vectors' samples first (in sample order), then the rest robot by robot
-    const int64_t start = vectors_allowed(s) && small && 16 % n == 0 ? scatter_mean_vectors(s, first, last) / n : 0;
+    const int64_t start = small && 16 % n == 0 ? scatter_mean_vectors(s, first, last) / n : 0;
     for (int64_t b = start; b < s.B; ++b)
       for (int64_t i = first; i < last; ++i) add_to_entry(s, b * n + i, small);
   }
@@ -673,13 +611,15 @@ int64_t dcm_native_max_robots() { return 64; }
 // How many threads an OpenMP region starts here (the slots of the count scratch).
 int64_t dcm_native_threads() { return omp_get_max_threads(); }
 
-// Whether this CPU runs the vector walk (AVX-512 F, BW, CD, DQ and VL).
-int64_t dcm_native_has_avx512() { return has_avx512(); }
+// The widest vectors this CPU runs, in bits: 512 (AVX-512 F, BW, CD, DQ and VL), 256 (AVX2)
+// or 0.
+int64_t dcm_native_vector_bits() { return has_avx512() ? 512 : has_avx2() ? 256 : 0; }
 
-// The step; returns 1 where it walked the samples sixteen at a time, 0 robot by robot.
+// The step; returns the width of the vectors its environment loop walked in (512 or 256
+// bits), or 0 where it walked robot by robot.
 int64_t dcm_native_moving_target_step(const Step* step) {
   const Step& s = *step;
-  const bool vectors = step_vectors(s);
+  const int64_t vectors = step_vectors(s);
   if (!vectors) {
     switch (s.n) {  // the common team sizes, unrolled
       case 2: for_each_env<2>(s); break;
@@ -699,7 +639,7 @@ int64_t dcm_native_moving_target_step(const Step* step) {
 #pragma omp for schedule(static)
     for (int64_t block = 0; block < blocks; ++block) {
       const int64_t begin = block * 256, end = std::min(N, begin + 256);
-      for (int64_t k = vectors_allowed(s) && small ? update_stats_vectors(s, begin, end) : begin; k < end; ++k) {
+      for (int64_t k = small ? update_stats_vectors(s, begin, end) : begin; k < end; ++k) {
         const float old = s.q_before ? s.q_before[s.index[k]] : s.q_old[k];
         add_update_stats(s, k, share_of(s, k, small), s.q[s.index[k]] - old);
       }

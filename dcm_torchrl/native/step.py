@@ -201,13 +201,14 @@ class NativeStep:
         s.waiting_mode = WAITING_MODES.index(loss.waiting)  # the C++'s 0, 1, 2
         s.waiting_reward = loss.waiting_reward
         s.gamma, s.alpha = loss.gamma, learner.update_rule.alpha
-        s.simd = int(use_simd())  # the C++ takes vectors only where the CPU has AVX-512
+        s.simd = simd_bits()  # at most this wide: the C++ takes only what the CPU has
         for name, tensor in (*self._tables.items(), *self._scratch.items()):
             setattr(s, name, tensor.data_ptr())
         self._owned: dict[str, torch.Tensor] = {}
-        #: How the last step's environment loop walked: "vector" (AVX-512, sixteen samples at
-        #: a time) or "robot" (one robot after another); None before the first step. (The mean
-        #: rule and the statistics take vectors wherever the CPU has them and ``simd`` is on.)
+        #: How the last step's environment loop walked: "avx512" (sixteen samples at a time),
+        #: "avx2" (eight) or "robot" (one robot after another); None before the first step.
+        #: (The statistics take the widest vectors allowed wherever the CPU has them, and the
+        #: mean rule AVX-512's.)
         self.walk: str | None = None
         self._obs: torch.Tensor | None = None
 
@@ -274,13 +275,22 @@ class NativeStep:
             self._q_before.copy_(learner.q_table.table.detach().view(-1))
         s.q_before = None if self._q_before is None else self._q_before.data_ptr()
         s.dq_stride = metrics._dq[0].numel()
-        vectors = self.library.dcm_native_moving_target_step(ctypes.byref(s))
-        self.walk = "vector" if vectors else "robot"
+        self.walk = WALKS[self.library.dcm_native_moving_target_step(ctypes.byref(s))]
         env.rng.advance()
         policy_rng.advance()
 
 
-def use_simd() -> bool:
-    """Whether the native step may take its AVX-512 walk (where the CPU has it):
-    ``DCM_TORCHRL_NATIVE_SIMD=0`` keeps the robot-by-robot walk (the two agree bit for bit)."""
-    return os.environ.get("DCM_TORCHRL_NATIVE_SIMD", "1") != "0"
+#: ``DCM_TORCHRL_NATIVE_SIMD``'s values: the widest vectors, in bits, the native step may take.
+SIMD_BITS = {"avx512": 512, "avx2": 256, "0": 0}
+#: The walk of each width the C++ returns.
+WALKS = {512: "avx512", 256: "avx2", 0: "robot"}
+
+
+def simd_bits() -> int:
+    """The widest vectors the native step may take, where the CPU has them:
+    ``DCM_TORCHRL_NATIVE_SIMD`` is ``avx512`` (the default: the widest there is), ``avx2``, or
+    ``0`` (robot by robot). Every walk gives the same bits; this is for comparing them."""
+    value = os.environ.get("DCM_TORCHRL_NATIVE_SIMD", "avx512")
+    if value not in SIMD_BITS:
+        raise ValueError(f"DCM_TORCHRL_NATIVE_SIMD={value!r}: expected one of {list(SIMD_BITS)}")
+    return SIMD_BITS[value]
