@@ -53,7 +53,7 @@ DCM_TARGET static void step_vector(const Step& s, int64_t b, float* counts) {
   using I = typename W::I;
   using F = typename W::F;
   constexpr int V = W::L / N;  // environments in the vector
-  constexpr uint32_t TEAM = (1u << N) - 1u, ALL = W::L == 32 ? ~0u : (1u << W::L) - 1u;
+  constexpr uint32_t TEAM = (1u << N) - 1u, ALL = (1u << W::L) - 1u;  // a team's lanes, all lanes
   const int64_t k0 = b * N, A = s.A, K = s.K, C = s.C, S = s.S;
   const I lane = W::iota();
   const I robot = W::bit_and(lane, W::set1(N - 1));  // i of each lane
