@@ -586,7 +586,6 @@ static int64_t scatter_mean_vectors(const Step& s, int64_t first, int64_t last) 
   return 0;
 }
 
-
 static void scatter_mean(const Step& s, bool small) {
   const int64_t n = s.n;
 #pragma omp parallel
